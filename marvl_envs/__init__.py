@@ -1,0 +1,50 @@
+"""marvl_envs: Gymnasium environments with MARVL vision-language rewards.
+
+Importing the package registers every id declared by the registry files (no simulator, no torch)::
+
+    import gymnasium as gym, marvl_envs
+    env = gym.make("MARVL-drawer-open-v0")          # Meta-World, default camera, MARVL reward
+    env = gym.make("MARVL-drawer-open-corner3-v0")  # a camera variant
+    env = gym.make("MARVL-panda-push-v0")           # Panda-Gym
+
+``gym.make("marvl_envs:MARVL-drawer-open-v0")`` imports the package for clients that only take an id.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any
+
+# Headless rendering defaults, set before any simulator is imported (users never need to).
+os.environ.setdefault("MUJOCO_GL", "egl")
+if os.environ["MUJOCO_GL"] in ("egl", "osmesa"):
+    os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
+
+from marvl_envs import catalog  # noqa: E402
+from marvl_envs.errors import MarvlError, RegistryError, UnknownChoiceError  # noqa: E402
+
+__version__ = "0.1.0"
+
+catalog.register_builtin()
+
+
+def register_file(path: str | os.PathLike[str]) -> list[str]:
+    """Register tasks/cameras from a user registry file (same schema as ``registry/*.toml``).
+
+    Returns the ids it added. Errors name the file, entry and key; on error nothing is registered.
+
+    Example:
+        >>> import marvl_envs
+        >>> ids = marvl_envs.register_file("my_tasks.toml")  # doctest: +SKIP
+    """
+    return catalog.register_file(os.fspath(path))
+
+
+def __getattr__(name: str) -> Any:
+    # ENV_IDS is computed on access so it includes ids added by register_file()
+    if name == "ENV_IDS":
+        return catalog.env_ids()
+    raise AttributeError(f"module 'marvl_envs' has no attribute {name!r}")
+
+
+__all__ = ["ENV_IDS", "MarvlError", "RegistryError", "UnknownChoiceError", "__version__", "register_file"]

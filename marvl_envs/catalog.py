@@ -1,0 +1,105 @@
+"""The process-wide registry: built-in registry files plus the user's, and the gym ids they make.
+
+Kept apart from ``__init__`` so modules can reach the registry without import cycles.
+"""
+
+from __future__ import annotations
+
+import threading
+from pathlib import Path
+
+import gymnasium as gym
+
+from marvl_envs.errors import RegistryError
+from marvl_envs.registry import Registry, load_files
+
+ENTRY_POINT = "marvl_envs.env:MarvlEnv"
+VECTOR_ENTRY_POINT = "marvl_envs.vector:make_vector_env"
+_PACKAGE_DIR = Path(__file__).resolve().parent
+_lock = threading.Lock()
+_registry: Registry | None = None
+_env_ids: dict[str, tuple[str, str | None]] = {}  # id -> (task, camera or None for the default)
+
+
+def data_dir(name: str) -> Path:
+    """``registry`` or ``goals``: inside the installed wheel, else at the top of the source tree."""
+    inside = _PACKAGE_DIR / name
+    if inside.is_dir():
+        return inside
+    return _PACKAGE_DIR.parent / name
+
+
+def builtin_files() -> list[Path]:
+    files = sorted(data_dir("registry").glob("*.toml"))
+    if not files:
+        raise RegistryError(f"no registry files found in {data_dir('registry')}; the installation is incomplete")
+    return files
+
+
+def registry() -> Registry:
+    global _registry
+    with _lock:
+        if _registry is None:
+            _registry = load_files(builtin_files())
+        return _registry
+
+
+def env_ids_for(reg: Registry) -> dict[str, tuple[str, str | None]]:
+    ids: dict[str, tuple[str, str | None]] = {}
+    for task in reg.tasks:
+        ids[f"MARVL-{task}-v0"] = (task, None)
+        for camera in reg.task_cameras(task):
+            ids[f"MARVL-{task}-{camera}-v0"] = (task, camera)
+    return ids
+
+
+def _register_ids(ids: dict[str, tuple[str, str | None]], reg: Registry) -> None:
+    for env_id, (task, camera) in ids.items():
+        spec = reg.tasks[task]
+        steps = spec.max_episode_steps or reg.suites[spec.suite].max_episode_steps
+        gym.register(
+            id=env_id,
+            entry_point=ENTRY_POINT,
+            vector_entry_point=VECTOR_ENTRY_POINT,
+            max_episode_steps=steps,
+            kwargs={"task": task, "camera": camera},
+        )
+
+
+def register_builtin() -> None:
+    reg = registry()
+    ids = env_ids_for(reg)
+    with _lock:
+        new = {k: v for k, v in ids.items() if k not in gym.registry}
+        _register_ids(new, reg)
+        _env_ids.update(ids)
+
+
+def register_file(path: str | Path) -> list[str]:
+    """Register the tasks and cameras declared in a user's registry file; returns the new ids.
+
+    The file uses the schema of the built-in files (see README, "Registry files"). It may add
+    tasks to a built-in suite, cameras to a built-in suite (every task of that suite gets the new
+    camera variant), or whole new suites. All or nothing: on any error nothing is registered.
+    """
+    global _registry
+    base = registry()
+    with _lock:
+        merged = load_files([Path(path)], base=base)
+        old_ids = env_ids_for(base)
+        new_ids = {k: v for k, v in env_ids_for(merged).items() if k not in old_ids}
+        clash = [k for k in new_ids if k in gym.registry]
+        if clash:
+            raise RegistryError(f"{path}: ids already registered with gymnasium: {clash[:5]}")
+        _registry = merged
+        _register_ids(new_ids, merged)
+        _env_ids.update(new_ids)
+        return list(new_ids)
+
+
+def env_ids() -> tuple[str, ...]:
+    return tuple(_env_ids)
+
+
+def id_target(env_id: str) -> tuple[str, str | None]:
+    return _env_ids[env_id]

@@ -1,0 +1,272 @@
+"""MarvlEnv: a backend task + a camera + an encoder + the MARVL reward, as one ``gym.Env``.
+
+Example:
+    >>> import gymnasium as gym, marvl_envs
+    >>> env = gym.make("MARVL-drawer-open-v0", reward="sparse")
+    >>> obs, info = env.reset(seed=0)
+    >>> obs.shape
+    (39,)
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from marvl_envs import catalog
+from marvl_envs.errors import MarvlError, unknown_choice
+from marvl_envs.registry import REWARD_PARAMS, RENDER_QUALITIES, CameraSpec, TaskSpec, camera_from_mapping
+from marvl_envs.reward.modes import MODES, RewardMode, get_mode, resolve_params
+from marvl_envs.sim.base import SimAdapter
+
+INVALID_ACTION_POLICIES = ("raise", "clip")
+
+
+def make_adapter(
+    task: TaskSpec, camera: CameraSpec, image_size: tuple[int, int], render_quality: str, observation: str
+) -> SimAdapter:
+    """The sim adapter for a task; imports its simulator only now."""
+    suite = catalog.registry().suites[task.suite]
+    if suite.backend == "metaworld":
+        if observation != "flat":
+            raise MarvlError(f"observation={observation!r}: Meta-World observations are its flat 39-d state only")
+        from marvl_envs.sim.metaworld import MetaWorldAdapter
+
+        return MetaWorldAdapter(task, suite, camera, image_size, render_quality)
+    from marvl_envs.sim.panda import PandaAdapter
+
+    return PandaAdapter(task, suite, camera, image_size, observation)
+
+
+class MarvlEnv(gym.Env):
+    """A manipulation task that renders its own camera and returns the MARVL reward.
+
+    Args:
+        task: registry task name, e.g. ``"drawer-open"``.
+        camera: a camera name declared for the task's suite, or an inline pose as a dict
+            (``{"position": [...], "lookat": [...], "fovy": 45}`` for MuJoCo, ``{"target": [...],
+            "distance": 1, "yaw": 90, "pitch": -30}`` for PyBullet). Default: the suite's.
+        reward: reward mode (see ``marvl_envs.reward.modes``); default from the registry (``marvl``).
+        backbone: encoder spec (``openclip:ViT-B-32@laion2b_s34b_b79k``, ``mini``, ``tiny-random``,
+            ...); default ``$MARVL_BACKBONE`` or the paper's CLIP.
+        render_mode: ``"rgb_array"`` returns the frame the reward model sees.
+        render_quality: ``full`` | ``no-msaa`` | ``fast`` (MuJoCo only; default from the registry).
+        observation: ``"flat"`` (default) or ``"dict"`` (Panda-Gym's own Dict form).
+        terminate_on_success: end the episode at the first successful step (default False: the
+            backend's episode length, as Meta-World's benchmark protocol does).
+        invalid_action: non-finite actions always raise; out-of-range actions are clipped to the
+            action space (``"clip"``, default) or raise (``"raise"``).
+        goal_mode: ``fixed`` (shipped goal images) or ``episode`` (goals rendered for this episode
+            by an oracle rollout in a scratch simulator); default from the registry.
+        calibration: path of a ``marvl calibrate`` file; the CTS threshold then comes from it.
+        device, precision: encoder placement and autocast (``fp32`` | ``bf16`` | ``fp16``).
+        **reward_params: ``rho``, ``alpha``, ``quantile``, ``kappa``, ``stage_threshold``,
+            ``patience``, ``calibration_steps``.
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 30}
+
+    def __init__(
+        self,
+        task: str,
+        camera: str | Mapping[str, Any] | None = None,
+        *,
+        reward: str | None = None,
+        backbone: str | None = None,
+        render_mode: str | None = None,
+        render_quality: str | None = None,
+        image_size: tuple[int, int] | None = None,
+        observation: str = "flat",
+        terminate_on_success: bool = False,
+        invalid_action: str = "clip",
+        goal_mode: str | None = None,
+        calibration: str | os.PathLike[str] | None = None,
+        device: str | None = None,
+        precision: str | None = None,
+        **reward_params: Any,
+    ) -> None:
+        reg = catalog.registry()
+        if task not in reg.tasks:
+            raise unknown_choice("task", task, reg.tasks, "see marvl_envs.ENV_IDS or `marvl list`")
+        self.task_spec = reg.tasks[task]
+        suite = reg.suites[self.task_spec.suite]
+        self.camera_spec = self._resolve_camera(camera)
+        if render_mode not in (None, *self.metadata["render_modes"]):
+            raise unknown_choice("render_mode", render_mode, self.metadata["render_modes"])
+        self.render_mode = render_mode
+        quality = render_quality or suite.render_quality
+        if quality not in RENDER_QUALITIES:
+            raise unknown_choice("render_quality", quality, RENDER_QUALITIES)
+        if invalid_action not in INVALID_ACTION_POLICIES:
+            raise unknown_choice("invalid_action", invalid_action, INVALID_ACTION_POLICIES)
+        for key in reward_params:
+            if key not in REWARD_PARAMS or key == "mode":
+                valid = [*sorted(set(REWARD_PARAMS) - {"mode"}), *_MAKE_OPTIONS]
+                raise unknown_choice("option", key, valid, "these are gym.make keyword arguments")
+        self._init_kwargs = dict(
+            task=task, camera=camera, reward=reward, backbone=backbone, render_mode=render_mode,
+            render_quality=render_quality, image_size=image_size, observation=observation,
+            terminate_on_success=terminate_on_success, invalid_action=invalid_action, goal_mode=goal_mode,
+            calibration=calibration, device=device, precision=precision, **reward_params,
+        )  # fmt: skip
+        self.image_size = tuple(image_size or suite.image_size)
+        self.terminate_on_success = bool(terminate_on_success)
+        self.invalid_action = invalid_action
+        self.sim = make_adapter(self.task_spec, self.camera_spec, self.image_size, quality, observation)
+        self.observation_space = self.sim.observation_space
+        self.action_space = self.sim.action_space
+        declared = self.task_spec.max_episode_steps or suite.max_episode_steps
+        self.max_episode_steps = min(declared or self.sim.max_episode_steps, self.sim.max_episode_steps)
+
+        self.mode: RewardMode = get_mode(reward or reg.reward.get("mode", "marvl"))
+        self.reward_model = None
+        if self.mode.uses_vlm:
+            from marvl_envs.reward.vlm import VlmReward
+
+            self.reward_model = VlmReward.build(
+                env=self, backbone=backbone, goal_mode=goal_mode or self.task_spec.goal_mode,
+                calibration=calibration, device=device, precision=precision, overrides=reward_params,
+            )  # fmt: skip
+            self.params = self.reward_model.params
+        else:
+            self.params = resolve_params(reg.reward, self.task_spec.reward, reward_params)
+        self._frame: np.ndarray | None = None
+        self._steps = 0
+        self._needs_reset = True
+
+    # --- construction helpers ----------------------------------------------------------------------------------
+    def _resolve_camera(self, camera: str | Mapping[str, Any] | None) -> CameraSpec:
+        reg = catalog.registry()
+        suite = self.task_spec.suite
+        if camera is None or isinstance(camera, str):
+            names = reg.task_cameras(self.task_spec.name)
+            if camera is not None and camera not in names:
+                raise unknown_choice(f"camera for task {self.task_spec.name!r}", camera, names)
+            return reg.camera(self.task_spec.name, camera)
+        if isinstance(camera, Mapping):
+            return camera_from_mapping(suite, "inline", dict(camera), "gym.make(camera=...)")
+        raise MarvlError(f"camera: expected a camera name or a pose dict, got {type(camera).__name__}")
+
+    @property
+    def camera_name(self) -> str:
+        return self.camera_spec.name
+
+    # --- gym API -----------------------------------------------------------------------------------------------
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
+        super().reset(seed=seed)
+        # one backend seed per episode, drawn from our own RNG: reproducible from reset(seed=...) and
+        # lets a scratch simulator rebuild this episode's exact initial state (episode goals)
+        episode_seed = int(self.np_random.integers(0, 2**31 - 1))
+        obs, backend_info = self.sim.reset(episode_seed)
+        self.episode_seed = episode_seed
+        self._steps, self._needs_reset = 0, False
+        info: dict[str, Any] = {"is_success": False, "success": 0.0}
+        self._frame = None
+        if self.reward_model is not None:
+            self._frame = self.sim.render()
+            info.update(self.reward_model.reset(self._frame, episode_seed))
+        return obs, info
+
+    def step(self, action: Any) -> tuple[Any, float, bool, bool, dict[str, Any]]:
+        partial = self.step_simulation(action)
+        embedding = None
+        if self.reward_model is not None:
+            embedding = self.reward_model.encode([partial["frame"]])[0]
+        return self.finish_step(partial, embedding)
+
+    def step_simulation(self, action: Any) -> dict[str, Any]:
+        """First half of a step: simulate and render (no model). Vector envs batch the encoder between halves."""
+        if self._needs_reset:
+            raise gym.error.ResetNeeded("call reset() before step() (and again after an episode ends)")
+        action = self._check_action(action)
+        obs, backend_info = self.sim.step(action)
+        self._steps += 1
+        frame = self.sim.render() if self.reward_model is not None else None
+        self._frame = frame
+        return {"obs": obs, "backend_info": backend_info, "frame": frame}
+
+    def finish_step(
+        self, partial: dict[str, Any], embedding: np.ndarray | None
+    ) -> tuple[Any, float, bool, bool, dict[str, Any]]:
+        """Second half of a step: reward from the frame's embedding, termination, info."""
+        backend_info = partial["backend_info"]
+        success = self.sim.is_success(backend_info)
+        r_task = 1.0 if success else 0.0
+        info: dict[str, Any] = {
+            "is_success": success,
+            "success": float(success),
+            "r_task": r_task,
+            "dense_reward": self.sim.dense_reward(backend_info),
+        }
+        if self.mode.name == "dense":
+            reward = info["dense_reward"]
+        elif self.reward_model is not None:
+            assert embedding is not None
+            r_vlm, diagnostics = self.reward_model.step(embedding)
+            reward = r_task + self.params.rho * r_vlm
+            info.update(diagnostics, r_vlm=r_vlm)
+        else:
+            reward = r_task
+        terminated = self.terminate_on_success and success
+        truncated = self._steps >= self.max_episode_steps and not terminated
+        self._needs_reset = terminated or truncated
+        return partial["obs"], float(reward), terminated, truncated, info
+
+    def _check_action(self, action: Any) -> np.ndarray:
+        action = np.asarray(action, dtype=np.float32)
+        if action.shape != self.action_space.shape:
+            raise MarvlError(f"action has shape {action.shape}; expected {self.action_space.shape}")
+        bad = ~np.isfinite(action)
+        if bad.any():
+            raise MarvlError(
+                f"action has non-finite entries at indices {np.flatnonzero(bad).tolist()} ({action.tolist()}); "
+                "a NaN/inf action usually means the policy diverged"
+            )
+        low, high = self.action_space.low, self.action_space.high
+        if self.invalid_action == "raise" and ((action < low) | (action > high)).any():
+            raise MarvlError(f"action {action.tolist()} is outside the action space [{low.tolist()}, {high.tolist()}]")
+        return np.clip(action, low, high)
+
+    def render(self) -> np.ndarray | None:
+        if self.render_mode != "rgb_array":
+            return None
+        if self._frame is None:
+            self._frame = self.sim.render()
+        return self._frame
+
+    def close(self) -> None:
+        if getattr(self, "sim", None) is not None:
+            self.sim.close()
+        if getattr(self, "reward_model", None) is not None:
+            self.reward_model.close()
+
+    # --- pickling (async vector envs, multiprocessing) -----------------------------------------------------------
+    def __getstate__(self) -> dict[str, Any]:
+        # simulators and models don't pickle; rebuild from the constructor arguments instead
+        state = {"init_kwargs": self._init_kwargs}
+        if self.reward_model is not None:
+            state["calibration_state"] = self.reward_model.calibrator.state_dict()
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__init__(**state["init_kwargs"])  # type: ignore[misc]
+        if "calibration_state" in state and self.reward_model is not None:
+            self.reward_model.calibrator.load_state_dict(state["calibration_state"])
+
+
+_MAKE_OPTIONS = (
+    "camera", "reward", "backbone", "render_mode", "render_quality", "image_size", "observation",
+    "terminate_on_success", "invalid_action", "goal_mode", "calibration", "device", "precision",
+)  # fmt: skip
+
+
+def goals_root() -> Path:
+    return catalog.data_dir("goals")
+
+
+__all__ = ["MODES", "MarvlEnv", "make_adapter"]

@@ -1,0 +1,35 @@
+"""Errors that say what was wrong and what to do, with the closest valid choices first."""
+
+from __future__ import annotations
+
+import difflib
+from collections.abc import Iterable
+
+
+class MarvlError(ValueError):
+    """Base class of marvl_envs' input errors (a ValueError, so generic handlers still catch it)."""
+
+
+class RegistryError(MarvlError):
+    """A registry file is malformed; the message names the file, the entry and the key."""
+
+
+class UnknownChoiceError(MarvlError):
+    """An unknown task, camera, reward mode or option; the message lists the valid choices."""
+
+
+def closest_first(value: str, choices: Iterable[str]) -> list[str]:
+    """Valid choices sorted with the closest matches to ``value`` first (then alphabetically)."""
+    choices = sorted(set(choices))
+    close = difflib.get_close_matches(value, choices, n=len(choices), cutoff=0.5)
+    return close + [c for c in choices if c not in close]
+
+
+def unknown_choice(what: str, value: object, choices: Iterable[str], hint: str = "") -> UnknownChoiceError:
+    """Build the error for an unknown ``what`` (e.g. "camera"), listing valid choices closest first."""
+    ordered = closest_first(str(value), choices)
+    shown = ", ".join(ordered[:12]) + (f", ... ({len(ordered)} in all)" if len(ordered) > 12 else "")
+    message = f"unknown {what} {value!r}; valid choices (closest first): {shown}"
+    if hint:
+        message += f". {hint}"
+    return UnknownChoiceError(message)

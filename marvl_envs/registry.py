@@ -1,0 +1,458 @@
+"""Load and validate registry files (TOML) into frozen specs.
+
+A registry file may declare any of four top-level tables; several files merge into one
+:class:`Registry`, and a duplicate name across files is an error::
+
+    schema = 1
+    [reward]                      # reward defaults (the paper's table), one file only
+    [suites.<suite>]              # backend, default camera, image size, ...
+    [cameras.<suite>.<camera>]    # named MuJoCo camera, free pose (position/lookat/fovy) or orbit
+    [tasks.<task>]                # backend task, instruction, stages (text + end condition)
+
+Every key is checked: errors name the file, the entry (``tasks.drawer-open.stages[1]``) and the
+key, and say what was expected. Loading is all or nothing, so a bad file registers nothing.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import MappingProxyType
+from typing import Any
+
+from marvl_envs.conditions import Condition, ConditionError
+from marvl_envs.errors import RegistryError, closest_first
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover - exercised on Python 3.10 only
+    import tomli as tomllib
+
+SCHEMA_VERSION = 1
+BACKENDS = ("metaworld", "panda")
+CAMERA_KINDS = ("named", "pose", "orbit")
+GOAL_MODES = ("fixed", "episode")
+RENDER_QUALITIES = ("full", "no-msaa", "fast")
+# reward parameters a registry (and make()) may set; value = expected type
+REWARD_PARAMS: dict[str, type | tuple[type, ...]] = {
+    "mode": str,
+    "rho": float,
+    "alpha": float,
+    "quantile": float,
+    "kappa": float,
+    "stage_threshold": float,
+    "patience": int,
+    "calibration_steps": int,
+}
+
+
+@dataclass(frozen=True)
+class CameraSpec:
+    """One camera of a suite. ``kind``: named (a camera in the model), pose (free camera), orbit (PyBullet)."""
+
+    suite: str
+    name: str
+    kind: str
+    model_camera: str | None = None  # named: the camera's name in the MuJoCo model
+    rotate: int = 0  # degrees to rotate the rendered frame so it is upright (Meta-World corners: 180)
+    position: tuple[float, float, float] | None = None  # pose
+    lookat: tuple[float, float, float] | None = None  # pose
+    fovy: float | None = None  # pose (degrees); None keeps the model's
+    target: tuple[float, float, float] | None = None  # orbit
+    distance: float | None = None  # orbit
+    yaw: float | None = None  # orbit
+    pitch: float | None = None  # orbit
+    roll: float = 0.0  # orbit
+    source: str = ""
+
+    def pose_dict(self) -> dict[str, Any]:
+        """The declared pose as plain data (for manifests and calibration keys)."""
+        keys = {
+            "named": ("model_camera", "rotate"),
+            "pose": ("position", "lookat", "fovy", "rotate"),
+            "orbit": ("target", "distance", "yaw", "pitch", "roll", "rotate"),
+        }[self.kind]
+        pose = {k: getattr(self, k) for k in keys}
+        return {"kind": self.kind, **{k: list(v) if isinstance(v, tuple) else v for k, v in pose.items()}}
+
+
+@dataclass(frozen=True)
+class StageSpec:
+    """A sub-task: its text, how its end is recognised on an oracle rollout, optional user goal image."""
+
+    text: str
+    until: Condition
+    goal: Path | None = None
+
+
+@dataclass(frozen=True)
+class SuiteSpec:
+    name: str
+    backend: str
+    default_camera: str
+    image_size: tuple[int, int]  # (height, width)
+    render_quality: str
+    baseline: str
+    max_episode_steps: int | None = None  # None: the backend's own episode length
+    source: str = ""
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    name: str
+    suite: str
+    backend_task: str
+    instruction: str
+    baseline: str
+    stages: tuple[StageSpec, ...]
+    cameras: tuple[str, ...] | None  # None: every camera of the suite
+    goal_mode: str
+    reward: Mapping[str, Any] = field(default_factory=dict)  # per-task overrides
+    reward_by_backbone: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
+    max_episode_steps: int | None = None  # overrides the suite's
+    source: str = ""
+
+
+@dataclass(frozen=True)
+class Registry:
+    """Everything declared by a set of registry files. Immutable; :meth:`merge` returns a new one."""
+
+    suites: Mapping[str, SuiteSpec] = field(default_factory=dict)
+    cameras: Mapping[str, Mapping[str, CameraSpec]] = field(default_factory=dict)
+    tasks: Mapping[str, TaskSpec] = field(default_factory=dict)
+    reward: Mapping[str, Any] = field(default_factory=dict)
+
+    def merge(self, other: Registry, where: str = "") -> Registry:
+        for kind, mine, theirs in (("suite", self.suites, other.suites), ("task", self.tasks, other.tasks)):
+            for name in theirs:
+                if name in mine:
+                    raise RegistryError(f"{where}: duplicate {kind} {name!r} (already declared in {mine[name].source})")
+        cameras = {suite: dict(cams) for suite, cams in self.cameras.items()}
+        for suite, cams in other.cameras.items():
+            for name, cam in cams.items():
+                if name in cameras.get(suite, {}):
+                    raise RegistryError(
+                        f"{where}: duplicate camera {suite}.{name} (already declared in {cameras[suite][name].source})"
+                    )
+                cameras.setdefault(suite, {})[name] = cam
+        if self.reward and other.reward:
+            raise RegistryError(f"{where}: [reward] defaults are already declared by another registry file")
+        return Registry(
+            suites=MappingProxyType({**self.suites, **other.suites}),
+            cameras=MappingProxyType({s: MappingProxyType(c) for s, c in cameras.items()}),
+            tasks=MappingProxyType({**self.tasks, **other.tasks}),
+            reward=MappingProxyType(dict(self.reward or other.reward)),
+        )
+
+    def check(self, where: str = "") -> None:
+        """Cross-file checks: every task's suite and cameras exist, every suite's default camera exists."""
+        for suite in self.suites.values():
+            if suite.default_camera not in self.cameras.get(suite.name, {}):
+                raise RegistryError(
+                    f"{suite.source}: suites.{suite.name}.default_camera: camera {suite.default_camera!r} is not "
+                    f"declared; declared: {sorted(self.cameras.get(suite.name, {}))}"
+                )
+        for suite_name, cams in self.cameras.items():
+            if suite_name not in self.suites:
+                cam = next(iter(cams.values()))
+                raise RegistryError(f"{cam.source}: cameras.{suite_name}: unknown suite {suite_name!r}")
+        for task in self.tasks.values():
+            if task.suite not in self.suites:
+                raise RegistryError(
+                    f"{task.source}: tasks.{task.name}.suite: unknown suite {task.suite!r}; "
+                    f"declared: {closest_first(task.suite, self.suites)}"
+                )
+            for cam in task.cameras or ():
+                if cam not in self.cameras.get(task.suite, {}):
+                    raise RegistryError(
+                        f"{task.source}: tasks.{task.name}.cameras: unknown camera {cam!r}; "
+                        f"declared for {task.suite}: {closest_first(cam, self.cameras.get(task.suite, {}))}"
+                    )
+            _check_task_signals(task, self.suites[task.suite].backend)
+
+    def task_cameras(self, task: str) -> tuple[str, ...]:
+        spec = self.tasks[task]
+        return spec.cameras or tuple(self.cameras.get(spec.suite, {}))
+
+    def camera(self, task: str, name: str | None) -> CameraSpec:
+        spec = self.tasks[task]
+        name = name or self.suites[spec.suite].default_camera
+        return self.cameras[spec.suite][name]
+
+
+def load_file(path: str | Path) -> Registry:
+    """Parse and validate one registry file (no cross-file checks)."""
+    path = Path(path)
+    where = str(path)
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise RegistryError(f"{where}: registry file not found") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise RegistryError(f"{where}: not valid TOML: {exc}") from None
+    _check_keys(data, {"schema": int, "reward": dict, "suites": dict, "cameras": dict, "tasks": dict}, where, "")
+    if data.get("schema", SCHEMA_VERSION) != SCHEMA_VERSION:
+        raise RegistryError(f"{where}: schema: expected {SCHEMA_VERSION}, got {data['schema']!r}")
+    reward = _parse_reward(data.get("reward", {}), where, "reward") if "reward" in data else {}
+    suites = {name: _parse_suite(name, entry, where) for name, entry in data.get("suites", {}).items()}
+    cameras: dict[str, dict[str, CameraSpec]] = {}
+    for suite, cams in data.get("cameras", {}).items():
+        _expect(cams, dict, where, f"cameras.{suite}", "a table of cameras")
+        cameras[suite] = {name: _parse_camera(suite, name, entry, where) for name, entry in cams.items()}
+    tasks = {name: _parse_task(name, entry, path) for name, entry in data.get("tasks", {}).items()}
+    return Registry(suites=suites, cameras=cameras, tasks=tasks, reward=reward)
+
+
+def load_files(paths: Iterable[str | Path], base: Registry | None = None) -> Registry:
+    """Load several files on top of ``base`` and run the cross-file checks; all or nothing."""
+    registry = base or Registry()
+    last = ""
+    for path in paths:
+        last = str(path)
+        registry = registry.merge(load_file(path), where=last)
+    registry.check(last)
+    return registry
+
+
+# --- parsing helpers -------------------------------------------------------------------------------------------------
+
+
+def _expect(value: Any, kind: type | tuple[type, ...], where: str, entry: str, what: str) -> None:
+    # bool is an int in Python; a registry's `true` must not pass as a number
+    ok = isinstance(value, kind) and not (isinstance(value, bool) and kind in (int, float, (int, float)))
+    if not ok:
+        raise RegistryError(f"{where}: {entry}: expected {what}, got {type(value).__name__} {value!r}")
+
+
+def _check_keys(
+    entry: Mapping[str, Any],
+    allowed: Mapping[str, type | tuple[type, ...]],
+    where: str,
+    name: str,
+    required: Iterable[str] = (),
+) -> None:
+    if not isinstance(entry, Mapping):
+        raise RegistryError(f"{where}: {name or '<top level>'}: expected a table, got {type(entry).__name__}")
+    prefix = f"{name}." if name else ""
+    for key in entry:
+        if key not in allowed:
+            raise RegistryError(
+                f"{where}: {prefix}{key}: unknown key; allowed keys: {closest_first(key, allowed)}"
+            )
+    for key in required:
+        if key not in entry:
+            raise RegistryError(f"{where}: {prefix}{key}: missing required key")
+    for key, kind in allowed.items():
+        if key in entry:
+            number = kind is float or kind == (int, float)
+            _expect(entry[key], (int, float) if number else kind, where, f"{prefix}{key}", _type_name(kind))
+            if number and not math.isfinite(float(entry[key])):
+                raise RegistryError(f"{where}: {prefix}{key}: expected a finite number, got {entry[key]!r}")
+
+
+def _type_name(kind: type | tuple[type, ...]) -> str:
+    names = {str: "a string", int: "an integer", float: "a number", dict: "a table", list: "an array"}
+    if isinstance(kind, tuple):
+        return " or ".join(names.get(k, k.__name__) for k in kind)
+    return names.get(kind, kind.__name__)
+
+
+def _vector(value: Any, n: int, where: str, entry: str) -> tuple[float, ...]:
+    ok = isinstance(value, list) and len(value) == n
+    ok = ok and all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in value)
+    if not ok:
+        raise RegistryError(f"{where}: {entry}: expected an array of {n} finite numbers, got {value!r}")
+    return tuple(float(v) for v in value)
+
+
+def _choice(value: str, choices: Iterable[str], where: str, entry: str) -> str:
+    if value not in choices:
+        raise RegistryError(f"{where}: {entry}: expected one of {closest_first(value, choices)}, got {value!r}")
+    return value
+
+
+def _parse_reward(entry: Mapping[str, Any], where: str, name: str) -> dict[str, Any]:
+    _check_keys(entry, REWARD_PARAMS, where, name)
+    return {k: (float(v) if REWARD_PARAMS[k] is float else v) for k, v in entry.items()}
+
+
+def _parse_suite(name: str, entry: Mapping[str, Any], where: str) -> SuiteSpec:
+    entry_name = f"suites.{name}"
+    allowed = {
+        "backend": str,
+        "default_camera": str,
+        "image_size": list,
+        "render_quality": str,
+        "baseline": str,
+        "max_episode_steps": int,
+    }
+    _check_keys(entry, allowed, where, entry_name, required=("backend", "default_camera"))
+    size = _vector(entry.get("image_size", [224, 224]), 2, where, f"{entry_name}.image_size")
+    if any(s < 16 or s != int(s) for s in size):
+        raise RegistryError(f"{where}: {entry_name}.image_size: expected two integers >= 16, got {size}")
+    return SuiteSpec(
+        name=name,
+        backend=_choice(entry["backend"], BACKENDS, where, f"{entry_name}.backend"),
+        default_camera=entry["default_camera"],
+        image_size=(int(size[0]), int(size[1])),
+        render_quality=_choice(entry.get("render_quality", "fast"), RENDER_QUALITIES, where, f"{entry_name}.render_quality"),
+        baseline=entry.get("baseline", "robot arm"),
+        max_episode_steps=_positive_int(entry, "max_episode_steps", where, entry_name),
+        source=where,
+    )
+
+
+def _positive_int(entry: Mapping[str, Any], key: str, where: str, entry_name: str) -> int | None:
+    if key not in entry:
+        return None
+    if entry[key] < 1:
+        raise RegistryError(f"{where}: {entry_name}.{key}: expected an integer >= 1, got {entry[key]}")
+    return int(entry[key])
+
+
+_CAMERA_KEYS: dict[str, dict[str, type | tuple[type, ...]]] = {
+    "named": {"kind": str, "model_camera": str, "rotate": int},
+    "pose": {"kind": str, "position": list, "lookat": list, "fovy": float, "rotate": int},
+    "orbit": {"kind": str, "target": list, "distance": float, "yaw": float, "pitch": float, "roll": float, "rotate": int},
+}
+_CAMERA_REQUIRED = {"named": ("model_camera",), "pose": ("position", "lookat"), "orbit": ("target", "distance", "yaw", "pitch")}
+
+
+def _parse_camera(suite: str, name: str, entry: Mapping[str, Any], where: str) -> CameraSpec:
+    entry_name = f"cameras.{suite}.{name}"
+    if not isinstance(entry, Mapping):
+        raise RegistryError(f"{where}: {entry_name}: expected a table, got {type(entry).__name__}")
+    kind = entry.get("kind")
+    if kind is None:
+        raise RegistryError(f"{where}: {entry_name}.kind: missing required key (one of {list(CAMERA_KINDS)})")
+    _expect(kind, str, where, f"{entry_name}.kind", "a string")
+    _choice(kind, CAMERA_KINDS, where, f"{entry_name}.kind")
+    return camera_from_mapping(suite, name, entry, where)
+
+
+def camera_from_mapping(suite: str, name: str, entry: Mapping[str, Any], where: str) -> CameraSpec:
+    """Build a camera from plain data (registry entries and inline poses passed to ``gym.make``)."""
+    entry_name = f"cameras.{suite}.{name}"
+    kind = entry.get("kind") or ("pose" if "position" in entry else "orbit" if "target" in entry else "named")
+    _choice(kind, CAMERA_KINDS, where, f"{entry_name}.kind")
+    _check_keys(entry, _CAMERA_KEYS[kind], where, entry_name, required=_CAMERA_REQUIRED[kind])
+    rotate = int(entry.get("rotate", 0))
+    if rotate not in (0, 90, 180, 270):
+        raise RegistryError(f"{where}: {entry_name}.rotate: expected 0, 90, 180 or 270, got {rotate}")
+    fields: dict[str, Any] = {"suite": suite, "name": name, "kind": kind, "rotate": rotate, "source": where}
+    if kind == "named":
+        fields["model_camera"] = entry["model_camera"]
+    elif kind == "pose":
+        fields["position"] = _vector(entry["position"], 3, where, f"{entry_name}.position")
+        fields["lookat"] = _vector(entry["lookat"], 3, where, f"{entry_name}.lookat")
+        if fields["position"] == fields["lookat"]:
+            raise RegistryError(f"{where}: {entry_name}: position and lookat must differ")
+        if "fovy" in entry:
+            fields["fovy"] = float(entry["fovy"])
+            if not 1.0 <= fields["fovy"] <= 170.0:
+                raise RegistryError(f"{where}: {entry_name}.fovy: expected degrees in [1, 170], got {entry['fovy']}")
+    else:
+        fields["target"] = _vector(entry["target"], 3, where, f"{entry_name}.target")
+        fields.update({k: float(entry[k]) for k in ("distance", "yaw", "pitch")})
+        fields["roll"] = float(entry.get("roll", 0.0))
+        if fields["distance"] <= 0:
+            raise RegistryError(f"{where}: {entry_name}.distance: expected a positive number")
+    return CameraSpec(**fields)
+
+
+def _parse_stage(task: str, index: int, entry: Mapping[str, Any], path: Path) -> StageSpec:
+    where, entry_name = str(path), f"tasks.{task}.stages[{index}]"
+    _check_keys(entry, {"text": str, "until": str, "goal": str}, where, entry_name, required=("text", "until"))
+    if not entry["text"].strip():
+        raise RegistryError(f"{where}: {entry_name}.text: expected a non-empty string")
+    try:
+        until = Condition.parse(entry["until"])
+    except ConditionError as exc:
+        raise RegistryError(f"{where}: {entry_name}.until: {exc}") from None
+    goal = None
+    if "goal" in entry:  # user-supplied goal image, relative to the registry file
+        goal = Path(entry["goal"]).expanduser()
+        goal = goal if goal.is_absolute() else path.parent / goal
+    return StageSpec(text=entry["text"].strip(), until=until, goal=goal)
+
+
+def _parse_task(name: str, entry: Mapping[str, Any], path: Path) -> TaskSpec:
+    where, entry_name = str(path), f"tasks.{name}"
+    allowed = {
+        "suite": str,
+        "backend_task": str,
+        "instruction": str,
+        "baseline": str,
+        "stages": list,
+        "cameras": list,
+        "goal_mode": str,
+        "reward": dict,
+        "max_episode_steps": int,
+    }
+    _check_keys(entry, allowed, where, entry_name, required=("suite", "backend_task", "instruction", "stages"))
+    if not name or not all(c.isalnum() or c == "-" for c in name):
+        raise RegistryError(f"{where}: {entry_name}: task names may use letters, digits and '-' only")
+    if not entry["stages"]:
+        raise RegistryError(f"{where}: {entry_name}.stages: expected at least one stage")
+    stages = []
+    for i, stage in enumerate(entry["stages"]):
+        if not isinstance(stage, Mapping):
+            raise RegistryError(f"{where}: {entry_name}.stages[{i}]: expected a table with text and until")
+        stages.append(_parse_stage(name, i, stage, path))
+    texts = [s.text for s in stages]
+    if len(set(texts)) != len(texts):
+        raise RegistryError(f"{where}: {entry_name}.stages: stage texts must differ, got {texts}")
+    cameras = entry.get("cameras")
+    if cameras is not None and (not cameras or not all(isinstance(c, str) for c in cameras)):
+        raise RegistryError(f"{where}: {entry_name}.cameras: expected a non-empty array of camera names")
+    reward_entry = dict(entry.get("reward", {}))
+    by_backbone = reward_entry.pop("by_backbone", {})
+    _expect(by_backbone, dict, where, f"{entry_name}.reward.by_backbone", "a table keyed by backbone spec")
+    return TaskSpec(
+        name=name,
+        suite=entry["suite"],
+        backend_task=entry["backend_task"],
+        instruction=entry["instruction"],
+        baseline=entry.get("baseline", "robot arm"),
+        stages=tuple(stages),
+        cameras=tuple(cameras) if cameras is not None else None,
+        goal_mode=_choice(entry.get("goal_mode", "fixed"), GOAL_MODES, where, f"{entry_name}.goal_mode"),
+        reward=MappingProxyType(_parse_reward(reward_entry, where, f"{entry_name}.reward")),
+        reward_by_backbone=MappingProxyType(
+            {
+                spec: MappingProxyType(_parse_reward(params, where, f"{entry_name}.reward.by_backbone.{spec}"))
+                for spec, params in by_backbone.items()
+            }
+        ),
+        max_episode_steps=_positive_int(entry, "max_episode_steps", where, entry_name),
+        source=where,
+    )
+
+
+def _check_task_signals(task: TaskSpec, backend: str) -> None:
+    try:
+        available = backend_signals(backend, task.backend_task)
+    except ConditionError as exc:
+        raise RegistryError(f"{task.source}: tasks.{task.name}.backend_task: {exc}") from None
+    for i, stage in enumerate(task.stages):
+        try:
+            stage.until.check_signals(available, f"tasks.{task.name}.stages[{i}].until")
+        except ConditionError as exc:
+            raise RegistryError(f"{task.source}: {exc}") from None
+
+
+def backend_signals(backend: str, backend_task: str) -> frozenset[str]:
+    """Signal names a backend reports for a task (numpy-only modules: no simulator is imported)."""
+    if backend == "metaworld":
+        from marvl_envs.sim.metaworld_signals import METAWORLD_SIGNALS
+
+        return METAWORLD_SIGNALS
+    from marvl_envs.sim.panda_oracles import PANDA_GYM_IDS, PANDA_SIGNALS
+
+    by_gym_id = {gym_id: task for task, gym_id in PANDA_GYM_IDS.items()}
+    if backend_task not in by_gym_id:
+        raise ConditionError(f"unknown Panda-Gym task {backend_task!r}; valid: {closest_first(backend_task, by_gym_id)}")
+    return PANDA_SIGNALS[by_gym_id[backend_task]]

@@ -1,0 +1,128 @@
+"""The per-step MARVL reward on embeddings: stage tracker -> score (TDP) -> CTS gate -> staged reward.
+
+Pure numpy: embeddings in, floats out; no simulator, no model.
+
+Choices the paper leaves open, and what we do:
+- ``o_start`` of stage 0 is the first frame of *this* episode (so c_t = 0 at the start, whatever the
+  episode's randomised layout); ``o_start`` of stage k > 0 is stage k-1's goal image. A stage only
+  advances once the frame matches that goal image (cosine > stage_threshold for `patience` steps),
+  so at the transition the two are near-identical, and unlike "the frame at the transition" it is
+  also defined for stages the calibration rollout never reached.
+- Across stages the reward is ``(k + r_stage) / K`` (``staged_reward``): finishing a stage adds an
+  offset, so the reward does not drop at a transition, and gated rewards stay in [0, 1].
+- During online calibration (the first ``calibration_steps`` steps of an env) gated modes return
+  r_vlm = 0 (the gate is closed until theta is known: no spurious reward from noise) and
+  ``info["theta"]`` is None. Pre-calibrate with ``marvl calibrate`` to skip the window.
+- The calibration collects, every step, the ungated score against every stage, so each stage gets
+  its own theta from the same frames.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from marvl_envs.reward.gating import OnlineCalibrator, cts_gate
+from marvl_envs.reward.modes import RewardMode, RewardParams
+from marvl_envs.reward.projection import cosine, tdp_score, vlmrm_score
+from marvl_envs.reward.stages import StageTracker, staged_reward
+
+
+@dataclass(frozen=True)
+class StageEmbeddings:
+    """What the reward compares frames with: one row per stage."""
+
+    texts: np.ndarray  # (K, D) stage texts (or the instruction, for single-stage modes)
+    goals: np.ndarray  # (K, D) stage goal images
+    baseline: np.ndarray  # (D,) baseline text ("robot arm")
+
+    @property
+    def n_stages(self) -> int:
+        return int(self.texts.shape[0])
+
+
+class RewardPipeline:
+    """Stateful per-env reward; :meth:`reset` at every episode start, :meth:`step` after every frame.
+
+    Example:
+        >>> import numpy as np
+        >>> from marvl_envs.reward.modes import MODES, RewardParams
+        >>> e = np.eye(4)
+        >>> emb = StageEmbeddings(texts=e[[1]], goals=e[[1]], baseline=e[0])
+        >>> p = RewardPipeline(MODES["clip"], RewardParams(), emb)
+        >>> p.reset(e[0])
+        >>> round(p.step(e[1])[0], 3)
+        1.0
+    """
+
+    def __init__(
+        self,
+        mode: RewardMode,
+        params: RewardParams,
+        embeddings: StageEmbeddings,
+        calibrator: OnlineCalibrator | None = None,
+    ) -> None:
+        self.mode, self.params, self.emb = mode, params, embeddings
+        n = embeddings.n_stages
+        self.tracker = StageTracker(n, params.stage_threshold, params.patience)
+        # shared across resets (and across the envs of a vector env when passed in)
+        self.calibrator = calibrator or OnlineCalibrator(params.calibration_steps, params.quantile, n)
+        self._episode_start: np.ndarray | None = None
+
+    @property
+    def theta(self) -> np.ndarray | None:
+        return self.calibrator.theta if self.calibrator.ready else None
+
+    def reset(self, first_frame: np.ndarray) -> None:
+        self.tracker.reset()
+        self._episode_start = np.asarray(first_frame, dtype=np.float64)
+
+    def start_of(self, stage: int) -> np.ndarray:
+        assert self._episode_start is not None, "call reset() before step()"
+        return self._episode_start if stage == 0 else self.emb.goals[stage - 1]
+
+    def scores(self, frame: np.ndarray) -> np.ndarray:
+        """The ungated score of ``frame`` against every stage, shape (K,)."""
+        return np.array([self._score(frame, k) for k in range(self.emb.n_stages)])
+
+    def _score(self, frame: np.ndarray, k: int) -> float:
+        text, p = self.emb.texts[k], self.params
+        if self.mode.score == "tdp":
+            return float(tdp_score(frame, self.start_of(k), self.emb.goals[k], text, self.emb.baseline, p.alpha))
+        if self.mode.score == "vlmrm":
+            return float(vlmrm_score(frame, text, self.emb.baseline, p.alpha))
+        return float(cosine(frame, text))
+
+    def step(self, frame: np.ndarray) -> tuple[float, dict[str, Any]]:
+        """Reward for one frame embedding; returns (r_vlm, diagnostics)."""
+        frame = np.asarray(frame, dtype=np.float64)
+        stage_before = self.tracker.stage
+        scores = self.scores(frame) if self.mode.gated else None
+        score = float(scores[stage_before]) if scores is not None else self._score(frame, stage_before)
+        calibrating = False
+        if self.mode.gated:
+            calibrating = not self.calibrator.ready
+            if calibrating:
+                self.calibrator.add(scores)
+            theta = self.theta
+            r_stage = 0.0 if theta is None else float(cts_gate(score, float(theta[stage_before]), self.params.kappa))
+        else:
+            theta, r_stage = None, score
+        goal_similarity = float(cosine(frame, self.emb.goals[stage_before]))
+        if self.mode.multi_stage:
+            self.tracker.update(goal_similarity)
+            r_vlm = staged_reward(stage_before, self.emb.n_stages, r_stage)
+        else:
+            r_vlm = r_stage
+        return r_vlm, {
+            "stage": stage_before,
+            "next_stage": self.tracker.stage,
+            "stage_advanced": self.tracker.stage != stage_before,
+            "score": score,
+            "r_stage": r_stage,
+            "goal_similarity": goal_similarity,
+            "theta": None if theta is None else float(theta[stage_before]),
+            "calibrating": calibrating,
+        }

@@ -1,0 +1,75 @@
+"""The interface every simulator adapter implements.
+
+Only the adapters (``marvl_envs.sim.metaworld``, ``marvl_envs.sim.panda``) import a simulator,
+and they do so when an env is made, never when ``marvl_envs`` is imported.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+
+from marvl_envs.registry import CameraSpec, SuiteSpec, TaskSpec
+
+
+class SimAdapter(ABC):
+    """A backend task behind a uniform, upright-rendering, seedable interface."""
+
+    observation_space: spaces.Space
+    action_space: spaces.Box
+    max_episode_steps: int
+    signal_names: frozenset[str]
+
+    def __init__(self, task: TaskSpec, suite: SuiteSpec, camera: CameraSpec, image_size: tuple[int, int]) -> None:
+        self.task, self.suite, self.camera = task, suite, camera
+        self.image_size = image_size
+
+    @abstractmethod
+    def reset(self, seed: int | None) -> tuple[Any, dict[str, Any]]:
+        """Start an episode; ``seed`` (when given) fixes the backend's initial-state randomness."""
+
+    @abstractmethod
+    def step(self, action: np.ndarray) -> tuple[Any, dict[str, Any]]:
+        """Advance one control step; returns (observation, backend info)."""
+
+    @abstractmethod
+    def is_success(self, info: dict[str, Any]) -> bool:
+        """The backend's own success flag for the last step."""
+
+    @abstractmethod
+    def dense_reward(self, info: dict[str, Any]) -> float:
+        """The backend's hand-made dense reward for the last step (the paper's Oracle)."""
+
+    @abstractmethod
+    def signals(self) -> dict[str, float]:
+        """Stage signals (see ``marvl_envs.conditions``) for the current state."""
+
+    @abstractmethod
+    def render(self, camera: CameraSpec | None = None) -> np.ndarray:
+        """An upright uint8 (H, W, 3) frame from ``camera`` (default: the env's camera)."""
+
+    def set_camera(self, camera: CameraSpec) -> None:
+        self.camera = camera
+
+    @abstractmethod
+    def get_state(self) -> Any:
+        """A snapshot of the simulator state that :meth:`set_state` restores exactly."""
+
+    @abstractmethod
+    def set_state(self, state: Any) -> None: ...
+
+    def backend_version(self) -> str:
+        return "unknown"
+
+    def close(self) -> None:  # noqa: B027 - optional hook
+        pass
+
+
+def rotate_upright(frame: np.ndarray, degrees: int) -> np.ndarray:
+    """Rotate (never mirror) a frame counter-clockwise by ``degrees`` so its up is up."""
+    if degrees % 360 == 0:
+        return frame
+    return np.ascontiguousarray(np.rot90(frame, k=(degrees // 90) % 4))
