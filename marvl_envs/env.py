@@ -63,7 +63,8 @@ class MarvlEnv(gym.Env):
             action space (``"clip"``, default) or raise (``"raise"``).
         goal_mode: ``fixed`` (shipped goal images) or ``episode`` (goals rendered for this episode
             by an oracle rollout in a scratch simulator); default from the registry.
-        calibration: path of a ``marvl calibrate`` file; the CTS threshold then comes from it.
+        calibration: path of a ``marvl calibrate`` file (the CTS threshold then comes from it), or
+            ``"auto"``: the file ``marvl calibrate`` wrote to its default place, if any; else online.
         device, precision: encoder placement and autocast (``fp32`` | ``bf16`` | ``fp16``).
         **reward_params: ``rho``, ``alpha``, ``quantile``, ``kappa``, ``stage_threshold``,
             ``patience``, ``calibration_steps``.
@@ -117,6 +118,7 @@ class MarvlEnv(gym.Env):
         self.image_size = tuple(image_size or suite.image_size)
         self.terminate_on_success = bool(terminate_on_success)
         self.invalid_action = invalid_action
+        self.sim_render_quality, self.observation_form = quality, observation
         self.sim = make_adapter(self.task_spec, self.camera_spec, self.image_size, quality, observation)
         self.observation_space = self.sim.observation_space
         self.action_space = self.sim.action_space

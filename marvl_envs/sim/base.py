@@ -7,6 +7,7 @@ and they do so when an env is made, never when ``marvl_envs`` is imported.
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -50,6 +51,10 @@ class SimAdapter(ABC):
     @abstractmethod
     def render(self, camera: CameraSpec | None = None) -> np.ndarray:
         """An upright uint8 (H, W, 3) frame from ``camera`` (default: the env's camera)."""
+
+    @abstractmethod
+    def make_oracle(self) -> Callable[[], np.ndarray]:
+        """A scripted expert for this task: each call returns the action for the current state."""
 
     def set_camera(self, camera: CameraSpec) -> None:
         self.camera = camera

@@ -15,6 +15,7 @@ import atexit
 import math
 import os
 import weakref
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -118,6 +119,12 @@ class MetaWorldAdapter(SimAdapter):
 
     def dense_reward(self, info: dict[str, Any]) -> float:
         return float(info.get("dense_reward", 0.0))
+
+    def make_oracle(self) -> Callable[[], np.ndarray]:
+        from metaworld.policies import ENV_POLICY_MAP  # Meta-World's scripted expert for every v3 task
+
+        policy = ENV_POLICY_MAP[self.task.backend_task]()
+        return lambda: np.clip(policy.get_action(self._obs), -1.0, 1.0).astype(np.float32)
 
     def signals(self) -> dict[str, float]:
         return metaworld_signals(self.env, self._obs, self._info, self._init_obs, self._steps)

@@ -7,6 +7,7 @@ with ``observation="dict"``.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -15,7 +16,7 @@ from gymnasium import spaces
 from marvl_envs.errors import unknown_choice
 from marvl_envs.registry import CameraSpec, SuiteSpec, TaskSpec
 from marvl_envs.sim.base import SimAdapter, rotate_upright
-from marvl_envs.sim.panda_oracles import PANDA_GYM_IDS, PANDA_SIGNALS, panda_signals
+from marvl_envs.sim.panda_oracles import PANDA_GYM_IDS, PANDA_SIGNALS, make_panda_oracle, panda_signals
 
 OBSERVATION_FORMS = ("flat", "dict")
 
@@ -95,6 +96,11 @@ class PandaAdapter(SimAdapter):
 
     def dense_reward(self, info: dict[str, Any]) -> float:
         return float(info.get("dense_reward", 0.0))
+
+    def make_oracle(self) -> Callable[[], np.ndarray]:
+        oracle = make_panda_oracle(self.panda_task)
+        oracle.reset()
+        return lambda: oracle(self.env, self._obs)
 
     def signals(self) -> dict[str, float]:
         return panda_signals(self.panda_task, self.env, self._obs, self._init_obs, self._steps)

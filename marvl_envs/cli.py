@@ -1,0 +1,130 @@
+"""``marvl`` command line: list ids, generate goal images, contact sheets, calibration, demo.
+
+Run ``marvl <command> --help`` for each command's options.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from marvl_envs import catalog
+from marvl_envs.errors import MarvlError, unknown_choice
+
+
+def _resolve_targets(target: str) -> list[tuple[str, str | None]]:
+    """``all`` | an env id | a task name -> [(task, camera or None)]."""
+    reg = catalog.registry()
+    if target == "all":
+        return [(t, None) for t in reg.tasks]
+    ids = dict(catalog.env_ids_for(reg))
+    if target in ids:
+        return [ids[target]]
+    if target in reg.tasks:
+        return [(target, None)]
+    raise unknown_choice("env id or task", target, [*reg.tasks, *ids, "all"])
+
+
+def cmd_list(args: argparse.Namespace) -> int:
+    reg = catalog.registry()
+    if args.ids:
+        print("\n".join(catalog.env_ids()))
+        return 0
+    for name, task in reg.tasks.items():
+        if args.suite and task.suite != args.suite:
+            continue
+        stages = " -> ".join(s.text for s in task.stages)
+        print(f"{name:28s} {task.suite:9s} cameras={','.join(reg.task_cameras(name))}  stages: {stages}")
+    return 0
+
+
+def cmd_goals(args: argparse.Namespace) -> int:
+    from marvl_envs.goal_generation import generate
+
+    targets = _resolve_targets(args.target)
+    tasks = list(dict.fromkeys(t for t, _ in targets))
+    camera_filter = args.camera or ([c for _, c in targets if c] or None)
+    written = generate(tasks, cameras=camera_filter, seed=args.seed, retries=args.retries, root=args.out)
+    print(f"wrote {len(written)} goal sets under {args.out or 'the package goals/ folder'}")
+    return 0
+
+
+def cmd_render(args: argparse.Namespace) -> int:
+    from marvl_envs.contact_sheet import contact_sheet
+
+    (task, _), *_ = _resolve_targets(args.target)
+    out = Path(args.out or f"{task}-goals.png")
+    contact_sheet(task, out, root=args.goals)
+    print(f"wrote {out}")
+    return 0
+
+
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    from marvl_envs.calibrate import calibrate
+
+    path = calibrate(args.env_id, steps=args.steps, backbone=args.backbone, out=args.out, seed=args.seed)
+    print(f"wrote {path}")
+    return 0
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from marvl_envs.demo import run_demo
+
+    run_demo(args.env_id, backbone=args.backbone, out_dir=Path(args.out), seed=args.seed, reward=args.reward)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="marvl", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("list", help="list tasks (or every env id with --ids)")
+    p.add_argument("--ids", action="store_true", help="print every registered env id")
+    p.add_argument("--suite", help="only tasks of this suite (metaworld, panda)")
+    p.set_defaults(func=cmd_list)
+
+    p = sub.add_parser("goals", help="roll out scripted oracles and write stage goal images")
+    p.add_argument("target", help="env id, task name, or 'all'")
+    p.add_argument("--camera", nargs="+", help="only these cameras (default: every declared camera)")
+    p.add_argument("--seed", type=int, default=0, help="oracle rollout seed (default 0)")
+    p.add_argument("--retries", type=int, default=5, help="further seeds to try when the oracle fails (default 5)")
+    p.add_argument("--out", type=Path, help="goals folder to write (default: the package's goals/)")
+    p.set_defaults(func=cmd_goals)
+
+    p = sub.add_parser("render", help="contact sheet PNG of a task's start frame and stage goals per camera")
+    p.add_argument("target", help="env id or task name")
+    p.add_argument("--out", help="output PNG (default <task>-goals.png)")
+    p.add_argument("--goals", type=Path, help="goals folder to read (default: the package's)")
+    p.set_defaults(func=cmd_render)
+
+    p = sub.add_parser("calibrate", help="run random actions and write the CTS threshold file")
+    p.add_argument("env_id")
+    p.add_argument("--steps", type=int, default=None, help="calibration steps (default: the registry's, 10000)")
+    p.add_argument("--backbone", help="encoder spec (default $MARVL_BACKBONE or the paper's CLIP)")
+    p.add_argument("--out", type=Path, help="output JSON (default: the user cache, where envs look with calibration='auto')")
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=cmd_calibrate)
+
+    p = sub.add_parser("demo", help="roll out an env's oracle and write what its cameras see and the reward")
+    p.add_argument("env_id", nargs="?", default="MARVL-drawer-open-v0")
+    p.add_argument("--backbone", default="mini", help="encoder spec (default: mini, which works offline)")
+    p.add_argument("--reward", default="marvl")
+    p.add_argument("--out", default="marvl-demo", help="output folder")
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=cmd_demo)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except MarvlError as exc:
+        print(f"marvl {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,194 @@
+"""Stage goal images: shipped (fixed), user-supplied, or rendered for the current episode.
+
+Layout of the shipped set (``goals/`` in the source tree, ``marvl_envs/goals/`` in the wheel)::
+
+    goals/<task>/<camera>/start.png, stage-0.png, stage-1.png, ..., manifest.json
+
+The manifest records the seed, backend version, camera pose, the step of every boundary and
+each image's sha256, so a stale or edited image is detected, never silently used.
+
+Goal frames come from the task's scripted oracle: roll it out, and capture the frame at the first
+step where each stage's ``until`` condition holds (checked in order). ``episode`` goals do the same
+in a scratch simulator seeded like the current episode, so a goal that moves every episode (Panda
+targets, Meta-World's task variations) is rendered where it is in *this* episode.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import os
+import tempfile
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from marvl_envs import catalog
+from marvl_envs.errors import MarvlError
+from marvl_envs.registry import CameraSpec, TaskSpec
+
+MANIFEST = "manifest.json"
+
+
+class GoalError(MarvlError):
+    """Goal images are missing, unreadable, stale, or an oracle could not reach a stage."""
+
+
+@dataclass(frozen=True)
+class GoalFrames:
+    start: np.ndarray  # (H, W, 3) uint8
+    stages: tuple[np.ndarray, ...]  # one per stage
+    steps: tuple[int, ...]  # oracle step at which each stage ended (-1: user-supplied)
+    reached: int  # stages the oracle reached (== len(stages) unless a fallback was used)
+
+
+def goals_dir() -> Path:
+    return catalog.data_dir("goals")
+
+
+def image_sha256(image: np.ndarray) -> str:
+    """Hash of the pixels (not the PNG bytes), so re-encoding an identical image keeps its hash."""
+    arr = np.ascontiguousarray(image, dtype=np.uint8)
+    return hashlib.sha256(repr(arr.shape).encode() + arr.tobytes()).hexdigest()
+
+
+def read_png(path: Path, what: str) -> np.ndarray:
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        with Image.open(path) as img:
+            return np.asarray(img.convert("RGB"), dtype=np.uint8)
+    except FileNotFoundError:
+        raise GoalError(f"{what}: goal image {path} does not exist") from None
+    except (UnidentifiedImageError, OSError) as exc:
+        raise GoalError(f"{what}: goal image {path} cannot be read as an image ({exc})") from None
+
+
+def png_bytes(image: np.ndarray) -> bytes:
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.fromarray(np.ascontiguousarray(image, dtype=np.uint8)).save(buf, format="PNG", optimize=False)
+    return buf.getvalue()
+
+
+def atomic_write(path: Path, data: bytes) -> None:
+    """Write via a temp file in the same folder + rename: a crash never leaves half a file."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.chmod(tmp, 0o644)  # mkstemp makes 0600 files; goal images are data others read
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def load_fixed_goals(task: TaskSpec, camera: CameraSpec, root: Path | None = None) -> GoalFrames:
+    """The shipped (or user-supplied) goal images of a task seen from a camera, hash-checked."""
+    folder = (root or goals_dir()) / task.name / camera.name
+    what = f"task {task.name!r}, camera {camera.name!r}"
+    fix = f"regenerate with `marvl goals {task.name} --camera {camera.name}`"
+    user = [s.goal for s in task.stages]
+    manifest: dict[str, Any] | None = None
+    manifest_path = folder / MANIFEST
+    if not all(user):
+        try:
+            manifest = json.loads(manifest_path.read_text())
+        except FileNotFoundError:
+            raise GoalError(f"{what}: no goal images at {folder} (missing {MANIFEST}); {fix}") from None
+        except json.JSONDecodeError as exc:
+            raise GoalError(f"{what}: {manifest_path} is not valid JSON ({exc}); {fix}") from None
+        texts = [s["text"] for s in manifest.get("stages", [])]
+        if texts != [s.text for s in task.stages]:
+            raise GoalError(f"{what}: {manifest_path} was made for stages {texts}, the registry declares "
+                            f"{[s.text for s in task.stages]}; {fix}")  # fmt: skip
+
+    def shipped(entry: dict[str, Any], label: str) -> np.ndarray:
+        image = read_png(folder / entry["file"], f"{what}, {label}")
+        if image_sha256(image) != entry["sha256"]:
+            raise GoalError(f"{what}, {label}: {folder / entry['file']} does not match its manifest hash; {fix}")
+        return image
+
+    start = shipped(manifest["start"], "start frame") if manifest else None
+    stages, steps = [], []
+    for i, stage in enumerate(task.stages):
+        if stage.goal is not None:
+            stages.append(read_png(stage.goal, f"{what}, stage {i} ({stage.text!r}), user goal"))
+            steps.append(-1)
+        else:
+            assert manifest is not None
+            entry = manifest["stages"][i]
+            stages.append(shipped(entry, f"stage {i} ({stage.text!r})"))
+            steps.append(int(entry["step"]))
+    if start is None:  # every stage user-supplied: no shipped start frame, use the first goal's size
+        start = np.zeros_like(stages[0])
+    return GoalFrames(start=start, stages=tuple(stages), steps=tuple(steps), reached=len(stages))
+
+
+def oracle_goal_frames(
+    adapter: Any, task: TaskSpec, seed: int, cameras: Sequence[CameraSpec], max_steps: int | None = None
+) -> dict[str, GoalFrames]:
+    """Roll the oracle from ``adapter.reset(seed)``; frames at each stage boundary, per camera.
+
+    Raises GoalError naming the task and the first stage the oracle did not reach.
+    """
+    adapter.reset(seed)
+    oracle = adapter.make_oracle()
+    start = {c.name: adapter.render(c) for c in cameras}
+    frames: dict[str, list[np.ndarray]] = {c.name: [] for c in cameras}
+    steps: list[int] = []
+    limit = max_steps or adapter.max_episode_steps
+    for step in range(1, limit + 1):
+        adapter.step(oracle())
+        signals = adapter.signals()
+        # several stages may end on the same step only if their conditions all hold; take them in order
+        while len(steps) < len(task.stages) and task.stages[len(steps)].until.holds(signals):
+            for c in cameras:
+                frames[c.name].append(adapter.render(c))
+            steps.append(step)
+        if len(steps) == len(task.stages):
+            break
+    if len(steps) < len(task.stages):
+        missing = task.stages[len(steps)]
+        raise GoalError(
+            f"task {task.name!r}, seed {seed}: the oracle did not reach stage {len(steps)} ({missing.text!r}, "
+            f"until {missing.until.text!r}) within {limit} steps"
+        )
+    return {
+        c.name: GoalFrames(start[c.name], tuple(frames[c.name]), tuple(steps), len(steps)) for c in cameras
+    }
+
+
+def write_goal_set(
+    task: TaskSpec, camera: CameraSpec, frames: GoalFrames, seed: int, backend_version: str, root: Path
+) -> Path:
+    """Write one (task, camera) goal set: PNGs first, manifest last (the manifest commits the set)."""
+    folder = root / task.name / camera.name
+    images = {"start.png": frames.start, **{f"stage-{i}.png": img for i, img in enumerate(frames.stages)}}
+    for name, image in images.items():
+        atomic_write(folder / name, png_bytes(image))
+    manifest = {
+        "task": task.name,
+        "camera": camera.name,
+        "camera_pose": camera.pose_dict(),
+        "seed": seed,
+        "backend": backend_version,
+        "image_shape": list(frames.start.shape),
+        "start": {"file": "start.png", "step": 0, "sha256": image_sha256(frames.start)},
+        "stages": [
+            {"index": i, "text": s.text, "until": s.until.text, "file": f"stage-{i}.png", "step": frames.steps[i],
+             "sha256": image_sha256(frames.stages[i])}
+            for i, s in enumerate(task.stages)
+        ],  # fmt: skip
+    }
+    atomic_write(folder / MANIFEST, (json.dumps(manifest, indent=2) + "\n").encode())
+    return folder

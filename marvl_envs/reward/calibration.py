@@ -1,0 +1,199 @@
+"""CTS calibration files: theta per stage, keyed by everything theta depends on, written atomically.
+
+A file is trusted only if its checksum verifies and its key equals the caller's expected key; otherwise
+``load_calibration`` raises a ``CalibrationError`` that says which file and how to regenerate it.
+
+Example:
+    >>> import tempfile, pathlib
+    >>> key = CalibrationKey("drawer-open", "corner", "clip-vit-b32", "marvl", {"alpha": 0.8})
+    >>> p = pathlib.Path(tempfile.mkdtemp()) / "cal.json"
+    >>> save_calibration(p, key, [0.21, 0.25], n_steps=10000)
+    >>> load_calibration(p, key).tolist()
+    [0.21, 0.25]
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import math
+import os
+import tempfile
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+FORMAT, VERSION = "marvl-calibration", 1
+ParamValue = bool | int | float | str
+PathArg = str | os.PathLike
+
+
+class CalibrationError(ValueError):
+    """Base class: a calibration file cannot be used."""
+
+
+class CalibrationNotFound(CalibrationError):
+    """No file at the path."""
+
+
+class CalibrationCorrupt(CalibrationError):
+    """Unreadable, wrong format/version, checksum mismatch or invalid theta."""
+
+
+class CalibrationStale(CalibrationError):
+    """Valid file, but computed for a different key (task, camera, backbone, params...)."""
+
+
+def _canonical(obj: Any) -> str:
+    return json.dumps(obj, sort_keys=True, separators=(",", ":"), ensure_ascii=True, allow_nan=False)
+
+
+def _sha256(obj: Any) -> str:
+    return hashlib.sha256(_canonical(obj).encode("ascii")).hexdigest()
+
+
+def _reject_constant(name: str) -> None:
+    raise ValueError(f"non-finite constant {name}")
+
+
+def _finite_number(t: Any) -> bool:
+    return isinstance(t, int | float) and not isinstance(t, bool) and math.isfinite(t)
+
+
+@dataclass(frozen=True)
+class CalibrationKey:
+    """What theta depends on. ``params`` may be given as a dict; it is stored as a sorted tuple of items."""
+
+    task: str
+    camera: str
+    backbone: str
+    mode: str
+    params: Mapping[str, ParamValue] | tuple[tuple[str, ParamValue], ...] = ()
+
+    def __post_init__(self) -> None:
+        items = tuple(sorted(dict(self.params).items()))
+        for k, v in items:
+            if not isinstance(k, str) or not (isinstance(v, str | bool) or _finite_number(v)):
+                raise ValueError(
+                    f"calibration key param {k!r}={v!r}: need a str name and a str/bool/int/finite float value"
+                )
+        object.__setattr__(self, "params", items)
+
+    def to_json(self) -> dict[str, Any]:
+        """Plain JSON-able dict (params as a sorted dict)."""
+        return {f: getattr(self, f) for f in ("task", "camera", "backbone", "mode")} | {"params": dict(self.params)}
+
+    @classmethod
+    def from_json(cls, d: Mapping[str, Any]) -> CalibrationKey:
+        return cls(str(d["task"]), str(d["camera"]), str(d["backbone"]), str(d["mode"]), dict(d.get("params", {})))
+
+    def digest(self) -> str:
+        """sha256 hex of the canonical JSON; 10000 and 10000.0 differ on purpose (types are part of the key)."""
+        return _sha256(self.to_json())
+
+    def diff(self, other: CalibrationKey) -> list[str]:
+        """Human-readable 'field: old -> new' lines for every field that differs (params per entry)."""
+        a, b = self._flat(), other._flat()
+        keys = [k for k in sorted(a.keys() | b.keys()) if _canonical(a.get(k)) != _canonical(b.get(k))]
+        return [f"{k}: {a.get(k, '<missing>')!r} -> {b.get(k, '<missing>')!r}" for k in keys]
+
+    def _flat(self) -> dict[str, Any]:
+        fields = {f: getattr(self, f) for f in ("task", "camera", "backbone", "mode")}
+        return fields | {f"params.{k}": v for k, v in self.params}
+
+
+def save_calibration(
+    path: PathArg, key: CalibrationKey, theta: Sequence[float], n_steps: int, extra: dict | None = None
+) -> None:
+    """Atomically write a checksummed calibration file (temp file + fsync + os.replace); creates parents."""
+    path = Path(path)
+    th = [float(t) for t in np.asarray(theta, dtype=np.float64).reshape(-1)]
+    if not th or not all(map(_finite_number, th)):
+        raise ValueError(f"theta must be a non-empty list of finite floats, got {th!r}")
+    if isinstance(n_steps, bool) or int(n_steps) != n_steps or n_steps < 1:
+        raise ValueError(f"n_steps must be a positive integer, got {n_steps!r}")
+    record: dict[str, Any] = {"format": FORMAT, "version": VERSION, "key": key.to_json(), "key_digest": key.digest(),
+                              "theta": th, "n_steps": int(n_steps), "extra": dict(extra or {}),
+                              "created": datetime.now(timezone.utc).isoformat(timespec="seconds")}  # fmt: skip
+    try:
+        record["checksum"] = _sha256(record)  # also proves `extra` is JSON-able before we touch the disk
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"calibration `extra` must be JSON-able with finite floats: {e}") from e
+    text = json.dumps(record, indent=2, sort_keys=True, allow_nan=False) + "\n"
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.chmod(tmp, 0o644)  # mkstemp makes 0600; calibration files are shared, not secret
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
+    with contextlib.suppress(OSError):  # persist the rename too (POSIX); the data itself is already safe
+        dfd = os.open(path.parent, os.O_RDONLY)
+        try:
+            os.fsync(dfd)
+        finally:
+            os.close(dfd)
+
+
+def read_calibration(path: PathArg, env_id: str | None = None) -> dict[str, Any]:
+    """Parse and verify a file (format, version, checksum, theta); no key check. ``key`` is a CalibrationKey."""
+    path = Path(path)
+    fix = f"re-run `marvl calibrate {env_id or '<env-id>'}` to regenerate it"
+
+    def corrupt(why: str) -> CalibrationCorrupt:
+        return CalibrationCorrupt(f"calibration file {path} is corrupt ({why}); delete it and {fix}")
+
+    try:
+        raw = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise CalibrationNotFound(f"no calibration file at {path}; {fix}") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise corrupt(f"unreadable: {e}") from e
+    try:
+        rec = json.loads(raw, parse_constant=_reject_constant)  # NaN/Infinity are not valid JSON
+    except ValueError as e:
+        raise corrupt(f"not JSON: {e}") from e
+    if not isinstance(rec, dict) or rec.get("format") != FORMAT:
+        raise corrupt(f"not a {FORMAT!r} file")
+    if rec.get("version") != VERSION:
+        raise corrupt(f"version {rec.get('version')!r}, this code reads version {VERSION}")
+    if rec.get("checksum") != _sha256({k: v for k, v in rec.items() if k != "checksum"}):
+        raise corrupt("checksum mismatch: edited or partially written")
+    theta = rec.get("theta")
+    if not isinstance(theta, list) or not theta or not all(_finite_number(t) for t in theta):
+        raise corrupt(f"theta is not a non-empty list of finite numbers: {theta!r}")
+    try:
+        key = CalibrationKey.from_json(rec["key"])
+    except (KeyError, TypeError, ValueError) as e:
+        raise corrupt(f"malformed key: {e}") from e
+    if key.digest() != rec.get("key_digest"):
+        raise corrupt("key_digest does not match key")
+    rec["key"] = key
+    return rec
+
+
+def load_calibration(
+    path: PathArg, expected_key: CalibrationKey, *, n_stages: int | None = None, env_id: str | None = None
+) -> np.ndarray:
+    """Verified theta (float64, one per stage) for ``expected_key``; ``n_stages`` also checks its length."""
+    rec = read_calibration(path, env_id)
+    fix = f"re-run `marvl calibrate {env_id or '<env-id>'}`"
+    if rec["key"].digest() != expected_key.digest():
+        changes = "; ".join(rec["key"].diff(expected_key))
+        raise CalibrationStale(f"calibration file {path} was made for a different setup ({changes}); {fix}")
+    theta = np.asarray(rec["theta"], dtype=np.float64)
+    if n_stages is not None and theta.shape != (n_stages,):
+        raise CalibrationCorrupt(f"calibration file {path} has {theta.size} thresholds, expected {n_stages}; {fix}")
+    return theta

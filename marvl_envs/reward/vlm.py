@@ -1,0 +1,166 @@
+"""Glue between an env, its encoder, its goal images and the numeric reward pipeline.
+
+Builds the stage embeddings once (texts are cached by the encoder; goal images are encoded once,
+or once per episode for ``goal_mode="episode"``), owns the calibrator (which survives resets), and
+keys calibration files by everything theta depends on.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from marvl_envs import catalog
+from marvl_envs.goals import GoalError, GoalFrames, image_sha256, load_fixed_goals, oracle_goal_frames
+from marvl_envs.reward.calibration import CalibrationKey, load_calibration
+from marvl_envs.reward.gating import OnlineCalibrator
+from marvl_envs.reward.modes import RewardMode, RewardParams, resolve_params
+from marvl_envs.reward.pipeline import RewardPipeline, StageEmbeddings
+
+if TYPE_CHECKING:
+    from marvl_envs.encoders import Encoder
+    from marvl_envs.env import MarvlEnv
+
+
+class VlmReward:
+    """The VLM part of one env's reward."""
+
+    def __init__(
+        self,
+        env: MarvlEnv,
+        encoder: Encoder,
+        backbone: str,
+        mode: RewardMode,
+        params: RewardParams,
+        goal_mode: str,
+        goals: GoalFrames | None,
+        calibration: str | os.PathLike[str] | None,
+    ) -> None:
+        self.env, self.encoder, self.backbone, self.mode, self.params = env, encoder, backbone, mode, params
+        self.goal_mode, self.fixed_goals = goal_mode, goals
+        task = env.task_spec
+        self.texts = [s.text for s in task.stages] if mode.multi_stage else [task.instruction]
+        self.n_stages = len(self.texts)
+        embedded = encoder.encode_texts([*self.texts, task.baseline])
+        self.text_emb, self.baseline_emb = embedded[:-1], embedded[-1]
+        self._scratch: Any = None
+        self.episode_goals_reached = self.n_stages
+        goal_emb = self._encode_goals(goals) if goals is not None else np.zeros_like(self.text_emb)
+        if calibration is not None:
+            theta = load_calibration(calibration, self.calibration_key(), n_stages=self.n_stages, env_id=None)
+            calibrator = OnlineCalibrator.from_theta(theta, n_steps=params.calibration_steps, quantile=params.quantile)
+        else:
+            calibrator = OnlineCalibrator(params.calibration_steps, params.quantile, self.n_stages)
+        self.pipeline = RewardPipeline(mode, params, self._stage_embeddings(goal_emb), calibrator)
+
+    @classmethod
+    def build(
+        cls,
+        env: MarvlEnv,
+        backbone: str | None,
+        goal_mode: str,
+        calibration: str | os.PathLike[str] | None,
+        device: str | None,
+        precision: str | None,
+        overrides: Mapping[str, Any],
+    ) -> VlmReward:
+        from marvl_envs.encoders import get_encoder, resolve_backbone
+
+        spec = resolve_backbone(backbone)
+        reg, task = catalog.registry(), env.task_spec
+        params = resolve_params(reg.reward, task.reward, task.reward_by_backbone.get(spec, {}), overrides)
+        if env.camera_spec.name == "inline" and goal_mode == "fixed":
+            goal_mode = "episode"  # no shipped images exist for an inline pose: render them per episode
+        goals = load_fixed_goals(task, env.camera_spec) if goal_mode == "fixed" else None
+        encoder = get_encoder(spec, device=device, precision=precision)
+        if calibration == "auto":  # the file `marvl calibrate` writes by default, when it exists
+            from marvl_envs.calibrate import default_calibration_path
+
+            found = default_calibration_path(task.name, env.camera_spec.name, spec, env.mode.name)
+            calibration = found if found.exists() else None
+        return cls(env, encoder, spec, env.mode, params, goal_mode, goals, calibration)
+
+    # --- embeddings ------------------------------------------------------------------------------------------------
+    def _encode_goals(self, goals: GoalFrames) -> np.ndarray:
+        images = list(goals.stages) if self.mode.multi_stage else [goals.stages[-1]]
+        return self.encoder.encode_images(np.stack(images))
+
+    def _stage_embeddings(self, goal_emb: np.ndarray) -> StageEmbeddings:
+        return StageEmbeddings(texts=self.text_emb, goals=goal_emb, baseline=self.baseline_emb)
+
+    def encode(self, frames: Sequence[np.ndarray]) -> np.ndarray:
+        return self.encoder.encode_images(np.stack(list(frames)))
+
+    @property
+    def calibrator(self) -> OnlineCalibrator:
+        return self.pipeline.calibrator
+
+    def calibration_key(self) -> CalibrationKey:
+        """Everything theta depends on; a file made under any other value is stale."""
+        task, camera = self.env.task_spec, self.env.camera_spec
+        params: dict[str, Any] = {
+            "alpha": self.params.alpha,
+            "quantile": self.params.quantile,
+            "stage_texts": _digest(self.texts + [task.baseline]),
+            "camera_pose": _digest([repr(sorted(camera.pose_dict().items()))]),
+            "image_size": "x".join(map(str, self.env.image_size)),
+            "render_quality": self.env.sim_render_quality,
+            "goal_mode": self.goal_mode,
+        }
+        if self.fixed_goals is not None:
+            params["goal_images"] = _digest([image_sha256(g) for g in self.fixed_goals.stages])
+        return CalibrationKey(task.name, camera.name, self.backbone, self.mode.name, params)
+
+    # --- episode -------------------------------------------------------------------------------------------------
+    def reset(self, first_frame: np.ndarray, episode_seed: int) -> dict[str, Any]:
+        if self.goal_mode == "episode":
+            self._render_episode_goals(episode_seed)
+        self.pipeline.reset(self.encode([first_frame])[0])
+        return {
+            "stage": 0,
+            "n_stages": self.n_stages,
+            "theta": None if self.pipeline.theta is None else float(self.pipeline.theta[0]),
+            "goal_source": self.goal_mode,
+            "episode_goals_reached": self.episode_goals_reached,
+        }
+
+    def _render_episode_goals(self, episode_seed: int) -> None:
+        if self._scratch is None:
+            from marvl_envs.env import make_adapter
+
+            env = self.env
+            self._scratch = make_adapter(
+                env.task_spec, env.camera_spec, env.image_size, env.sim_render_quality, env.observation_form
+            )
+        camera = self.env.camera_spec
+        try:
+            frames = oracle_goal_frames(self._scratch, self.env.task_spec, episode_seed, [camera])[camera.name]
+            self.episode_goals_reached = self.n_stages
+        except GoalError:
+            # the scripted expert fails on a few seeds of a few tasks: fall back to the shipped images
+            # and say so in info["episode_goals_reached"] rather than train on a missing goal
+            if self.fixed_goals is None:
+                self.fixed_goals = load_fixed_goals(self.env.task_spec, camera)
+            frames = self.fixed_goals
+            self.episode_goals_reached = 0
+        self.pipeline.emb = self._stage_embeddings(self._encode_goals(frames))
+
+    def step(self, embedding: np.ndarray) -> tuple[float, dict[str, Any]]:
+        return self.pipeline.step(embedding)
+
+    def close(self) -> None:
+        if self._scratch is not None:
+            self._scratch.close()
+            self._scratch = None
+
+
+def _digest(items: Sequence[str]) -> str:
+    return hashlib.sha256("\x1f".join(items).encode()).hexdigest()[:16]
+
+
+__all__ = ["Path", "VlmReward"]

@@ -1,0 +1,304 @@
+"""Numerics of the MARVL reward core: TDP projection, CTS gating/calibration, stage tracking."""
+
+from __future__ import annotations
+
+import json
+import pickle
+import warnings
+
+import numpy as np
+import pytest
+
+from marvl_envs.reward import (
+    OnlineCalibrator,
+    StageTracker,
+    cosine,
+    cts_gate,
+    cts_threshold,
+    progress_coordinate,
+    project_image,
+    project_onto_direction,
+    project_text,
+    staged_reward,
+    tdp_score,
+    vlmrm_score,
+)
+
+D = 16
+
+
+@pytest.fixture
+def rng() -> np.random.Generator:
+    return np.random.default_rng(1234)
+
+
+@pytest.fixture
+def strict():
+    """Any numpy floating-point event or Python warning fails the test."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        with np.errstate(all="raise"):
+            yield
+
+
+# ---------------------------------------------------------------- TDP projection
+
+
+@pytest.mark.parametrize("alpha", [0.0, 0.3, 0.8, 1.0])
+def test_projection_keeps_direction_and_scales_orthogonal(rng, alpha):
+    d = rng.normal(size=D)
+    x = rng.normal(size=(5, D))
+    u = d / np.linalg.norm(d)
+    along = (x @ u)[:, None] * u
+    ortho = x - along
+    p = project_onto_direction(x, d, alpha)
+    np.testing.assert_allclose(p, along + (1 - alpha) * ortho, atol=1e-12)
+    # Component along d is untouched, orthogonal norm shrinks by exactly (1 - alpha).
+    np.testing.assert_allclose(p @ u, x @ u, atol=1e-12)
+    np.testing.assert_allclose(
+        np.linalg.norm(p - (p @ u)[:, None] * u, axis=1), (1 - alpha) * np.linalg.norm(ortho, axis=1), atol=1e-12
+    )
+    # Scale of d does not matter; a 1-D x gives the same row.
+    np.testing.assert_allclose(project_onto_direction(x[0], 7.5 * d, alpha), p[0], atol=1e-12)
+
+
+def test_projection_hand_values():
+    np.testing.assert_allclose(project_onto_direction([3.0, 4.0], [0.0, 2.0], 0.5), [1.5, 4.0])
+    np.testing.assert_allclose(project_text([1.0, 1.0], [0.0, 1.0], 0.5), [1.0, 0.5])  # d_text = [1, 0]
+    # rel = [0.5, 1], d_img = [1, 0] -> P = [0.5, 0.2]; + start [0, 1]
+    np.testing.assert_allclose(project_image([0.5, 2.0], [0.0, 1.0], [1.0, 1.0], 0.8), [0.5, 1.2])
+
+
+@pytest.mark.parametrize("alpha", [0.0, 0.5, 0.8, 1.0])
+def test_appendix_d_identity(rng, alpha):
+    """e'(o_t) = e(o_start) + c_t d_img + (1 - alpha) eps_t with eps_t orthogonal to d_img."""
+    start, goal = rng.normal(size=D), rng.normal(size=D)
+    obs = start + rng.normal(size=(20, D))
+    d = goal - start
+    c = progress_coordinate(obs, start, goal)
+    eps = (obs - start) - c[:, None] * d
+    np.testing.assert_allclose(eps @ d, 0.0, atol=1e-10)
+    np.testing.assert_allclose(
+        project_image(obs, start, goal, alpha), start + c[:, None] * d + (1 - alpha) * eps, atol=1e-12
+    )
+
+
+def test_progress_coordinate_endpoints_and_noise_invariance(rng):
+    start, goal = rng.normal(size=D), rng.normal(size=D)
+    d = goal - start
+    assert progress_coordinate(start, start, goal) == pytest.approx(0.0, abs=1e-12)
+    assert progress_coordinate(goal, start, goal) == pytest.approx(1.0)
+    noise = rng.normal(size=D)
+    noise -= (noise @ d) / (d @ d) * d  # orthogonal to the task direction
+    assert progress_coordinate(start + 0.25 * d + 3 * noise, start, goal) == pytest.approx(0.25)
+    assert isinstance(progress_coordinate(goal, start, goal), float)
+    assert progress_coordinate(np.stack([start, goal]), start, goal).shape == (2,)
+
+
+def test_alpha_zero_is_raw_cosine(rng):
+    obs = rng.normal(size=(8, D)).astype(np.float32)
+    start, goal, text, base = (rng.normal(size=D).astype(np.float32) for _ in range(4))
+    raw = cosine(obs, text)
+    np.testing.assert_allclose(tdp_score(obs, start, goal, text, base, 0.0), raw, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(vlmrm_score(obs, text, base, 0.0), raw, rtol=0, atol=1e-12)
+    assert tdp_score(obs, start, goal, text, base, 0.0).dtype == np.float64
+    assert isinstance(tdp_score(obs[0], start, goal, text, base, 0.8), float)
+
+
+def _proj_matrix(d: np.ndarray, alpha: float) -> np.ndarray:
+    return alpha * np.outer(d, d) / (d @ d) + (1 - alpha) * np.eye(d.size)
+
+
+def test_tdp_score_matches_paper_formula(rng):
+    """r~ = cos(P_img(e_o - e_start) + e_start, P_text(e_l)), both projections built as explicit matrices."""
+    alpha = 0.8
+    obs = rng.normal(size=(6, D))
+    start, goal, text, base = (rng.normal(size=D) for _ in range(4))
+    e_o = (obs - start) @ _proj_matrix(goal - start, alpha).T + start
+    e_l = _proj_matrix(text - base, alpha) @ text
+    expected = (e_o @ e_l) / (np.linalg.norm(e_o, axis=1) * np.linalg.norm(e_l))
+    np.testing.assert_allclose(tdp_score(obs, start, goal, text, base, alpha), expected, atol=1e-12)
+    assert not np.allclose(expected, cosine(e_o, text), atol=1e-3)  # the text side really is projected
+
+
+@pytest.mark.parametrize("alpha", [0.3, 1.0])
+def test_vlmrm_matches_goal_baseline_formula(rng, alpha):
+    obs, text, base = rng.normal(size=(6, D)), rng.normal(size=D), rng.normal(size=D)
+    x = obs / np.linalg.norm(obs, axis=1, keepdims=True)
+    g, b = text / np.linalg.norm(text), base / np.linalg.norm(base)
+    d = g - b
+    expected = 1 - 0.5 * np.sum(((x - g) @ _proj_matrix(d, alpha).T) ** 2, axis=1)
+    np.testing.assert_allclose(vlmrm_score(obs, text, base, alpha), expected, atol=1e-12)
+    # Unlike alpha = 0, the result depends on the baseline.
+    assert not np.allclose(vlmrm_score(obs, text, base, alpha), cosine(obs, text))
+
+
+def test_tdp_restores_monotonicity_under_orthogonal_noise(rng):
+    """Appendix D, Theorem 3 limit: alpha = 1 and d_text parallel to d_img -> reward increasing in c_t."""
+    start, d = rng.normal(size=D), rng.normal(size=D)
+    goal = start + d
+    text, base = start + 2 * d, start  # d_text = 2 d_img
+    c = np.linspace(0, 1, 30)
+    noise = rng.normal(size=(30, D)) * 2.0
+    noise -= np.outer(noise @ d / (d @ d), d)
+    obs = start + c[:, None] * d + noise
+    assert np.all(np.diff(tdp_score(obs, start, goal, text, base, 1.0)) > 0)
+    assert np.any(np.diff(tdp_score(obs, start, goal, text, base, 0.0)) < 0)  # raw cosine is not monotone here
+
+
+def test_zero_direction_returns_input_without_warnings(rng, strict):
+    x, e = rng.normal(size=(3, D)), rng.normal(size=D)
+    np.testing.assert_array_equal(project_onto_direction(x, np.zeros(D), 0.8), x)
+    np.testing.assert_array_equal(project_image(x, e, e, 0.8), x)
+    np.testing.assert_array_equal(project_image(x, e, e + 1e-12, 0.8), x)  # float noise is not a direction
+    np.testing.assert_array_equal(project_text(e, e, 0.8), e)
+    np.testing.assert_array_equal(progress_coordinate(x, e, e), np.zeros(3))
+    t = rng.normal(size=D)
+    np.testing.assert_allclose(tdp_score(x, e, e, t, t, 0.8), cosine(x, t), atol=1e-12)
+    np.testing.assert_allclose(vlmrm_score(x, t, t, 0.8), cosine(x, t), atol=1e-12)
+
+
+def test_cosine_broadcast_zero_and_extreme_scale(strict):
+    a = np.array([[1.0, 0.0], [0.0, 0.0], [-2.0, 0.0]])
+    np.testing.assert_allclose(cosine(a, [3.0, 0.0]), [1.0, 0.0, -1.0])
+    assert cosine([0.0, 0.0], [0.0, 0.0]) == 0.0
+    assert isinstance(cosine([1.0, 2.0], [2.0, 1.0]), float)
+    assert cosine([1e200, 1e200], [1e-200, 1e-200]) == pytest.approx(1.0)
+    np.testing.assert_allclose(cosine(a, a), [1.0, 0.0, 1.0])  # row-wise, not a matrix
+
+
+def test_projection_rejects_bad_arguments():
+    with pytest.raises(ValueError, match="alpha"):
+        project_onto_direction([1.0, 0.0], [1.0, 0.0], 1.5)
+    with pytest.raises(ValueError, match="shape"):
+        project_onto_direction([1.0, 0.0, 0.0], [1.0, 0.0], 0.5)
+
+
+# ---------------------------------------------------------------- CTS
+
+
+def test_cts_threshold_is_the_m_quantile():
+    scores = np.arange(101, dtype=np.float64) / 100.0  # 0.00 .. 1.00
+    assert cts_threshold(scores, 0.97) == pytest.approx(0.97)
+    assert cts_threshold(scores, 1.0) == 1.0
+    rng = np.random.default_rng(0)
+    window = rng.normal(size=(1000, 3)) + np.array([0.0, 1.0, 2.0])
+    theta = cts_threshold(window, 0.9)
+    np.testing.assert_allclose(theta, np.quantile(window, 0.9, axis=0))
+    np.testing.assert_allclose(np.mean(window <= theta, axis=0), 0.9, atol=0.002)
+
+
+@pytest.mark.parametrize(
+    ("scores", "q", "match"),
+    [([], 0.9, "empty"), ([0.1, 0.2], 0.0, "quantile"), ([0.1], 1.5, "quantile"), ([0.1, np.nan], 0.9, "non-finite")],
+)
+def test_cts_threshold_rejects_bad_input(scores, q, match):
+    with pytest.raises(ValueError, match=match):
+        cts_threshold(scores, q)
+
+
+def test_cts_gate_midpoint_monotone_and_saturating(strict):
+    assert cts_gate(0.3, 0.3, 100.0) == 0.5
+    grid = np.linspace(-1, 1, 2001)
+    g = cts_gate(grid, 0.2, 100.0)
+    assert np.all(np.diff(g) >= 0) and np.all((g >= 0) & (g <= 1))
+    assert g[0] < 1e-30 and g[-1] == pytest.approx(1.0)
+    np.testing.assert_allclose(g, 1 / (1 + np.exp(-100.0 * (grid - 0.2))), rtol=1e-12)
+    np.testing.assert_allclose(cts_gate(0.2 + grid, 0.2, 7.0) + cts_gate(0.2 - grid, 0.2, 7.0), 1.0)
+    assert cts_gate(1.0, 0.0, 1e308) == 1.0 and cts_gate(-1.0, 0.0, 1e308) == 0.0
+    assert cts_gate(1e300, -1e300, 1e6) == 1.0
+    np.testing.assert_allclose(
+        cts_gate([0.5, 0.5], np.array([0.4, 0.6]), 10.0), [1 / (1 + np.exp(-1)), 1 / (1 + np.exp(1))]
+    )
+    assert isinstance(cts_gate(0.1, 0.0, 1.0), float)
+    with pytest.raises(ValueError, match="kappa"):
+        cts_gate(0.1, 0.0, 0.0)
+
+
+def test_online_calibrator_freezes_after_exactly_n_steps():
+    rng = np.random.default_rng(5)
+    rows = rng.uniform(size=(7, 3))
+    cal = OnlineCalibrator(n_steps=7, quantile=0.8, n_stages=3)
+    window_id = id(cal._window)
+    for i, r in enumerate(rows[:6]):
+        cal.add(r)
+        assert not cal.ready and cal.theta is None and cal.n_seen == i + 1
+    assert id(cal._window) == window_id and cal._window.shape == (7, 3) and cal._window.dtype == np.float32
+    cal.add(rows[6])
+    assert cal.ready and cal.n_seen == 7
+    expected = np.quantile(rows.astype(np.float32).astype(np.float64), 0.8, axis=0)
+    np.testing.assert_allclose(cal.theta, expected, rtol=1e-12)
+    cal.add([100.0, 100.0, 100.0])  # ignored once frozen
+    assert cal.n_seen == 7
+    np.testing.assert_allclose(cal.theta, expected, rtol=1e-12)
+    with pytest.raises(ValueError, match="3 scores"):
+        OnlineCalibrator(2, 0.5, 3).add([0.1, 0.2])
+    with pytest.raises(ValueError, match="non-finite"):
+        OnlineCalibrator(2, 0.5, 1).add([np.inf])
+
+
+def test_online_calibrator_state_roundtrip_mid_collection_and_pickle():
+    rows = np.random.default_rng(9).uniform(size=(5, 2))
+    ref = OnlineCalibrator(5, 0.5, 2)
+    for r in rows:
+        ref.add(r)
+    part = OnlineCalibrator(5, 0.5, 2)
+    for r in rows[:3]:
+        part.add(r)
+    resumed = OnlineCalibrator(5, 0.5, 2)
+    resumed.load_state_dict(json.loads(json.dumps(part.state_dict())))
+    assert resumed.n_seen == 3 and not resumed.ready
+    for r in rows[3:]:
+        resumed.add(r)
+    np.testing.assert_array_equal(resumed.theta, ref.theta)
+    done = OnlineCalibrator(1, 0.5, 2)
+    done.load_state_dict(json.loads(json.dumps(ref.state_dict())))
+    assert done.ready and done.n_steps == 5
+    np.testing.assert_array_equal(done.theta, ref.theta)
+    np.testing.assert_array_equal(pickle.loads(pickle.dumps(part)).state_dict()["window"], part.state_dict()["window"])
+    with pytest.raises(ValueError, match="stages"):
+        OnlineCalibrator(5, 0.5, 3).load_state_dict(ref.state_dict())
+    ready = OnlineCalibrator.from_theta([0.2, 0.3])
+    assert ready.ready and ready.n_stages == 2 and ready.theta.tolist() == [0.2, 0.3]
+
+
+# ---------------------------------------------------------------- stages
+
+
+def test_stage_needs_exactly_patience_consecutive_steps():
+    t = StageTracker(n_stages=3, threshold=0.9, patience=3)
+    assert [t.update(s) for s in (0.95, 0.95, 0.5, 0.95, 0.95)] == [0, 0, 0, 0, 0]  # patience-1, then a dip
+    assert t.streak == 2
+    assert t.update(0.9) == 0 and t.streak == 0  # at threshold is not above it
+    assert [t.update(0.95) for _ in range(2)] == [0, 0] and not t.just_advanced
+    assert t.update(0.95) == 1 and t.just_advanced and t.streak == 0
+    assert t.update(0.95) == 1 and not t.just_advanced  # counter restarted for the new stage
+    t.reset()
+    assert (t.stage, t.streak, t.just_advanced) == (0, 0, False)
+
+
+def test_stage_never_decreases_and_final_stage_stays():
+    t = StageTracker(n_stages=3, threshold=0.5, patience=2)
+    sims = np.random.default_rng(3).uniform(size=200)
+    stages = [t.update(float(s)) for s in sims]
+    assert np.all(np.diff(stages) >= 0) and stages[-1] == 2
+    assert [t.update(1.0) for _ in range(5)] == [2] * 5 and not t.just_advanced
+    single = StageTracker(n_stages=1, threshold=0.0, patience=1)
+    assert [single.update(1.0) for _ in range(3)] == [0, 0, 0]
+
+
+@pytest.mark.parametrize(("kw", "match"), [({"patience": 0}, "patience"), ({"n_stages": 0}, "n_stages")])
+def test_stage_tracker_validates(kw, match):
+    args = {"n_stages": 2, "threshold": 0.9, "patience": 2} | kw
+    with pytest.raises(ValueError, match=match):
+        StageTracker(**args)
+
+
+def test_staged_reward_never_drops_at_transition():
+    n = 3
+    rewards = [staged_reward(k, n, r) for k in range(n) for r in np.linspace(0.0, 1.0, 5)]
+    assert np.all(np.diff(rewards) >= 0) and rewards[0] == 0.0 and rewards[-1] == 1.0
+    assert staged_reward(0, n, 1.0) <= staged_reward(1, n, 0.0)  # last of stage 0 vs first of stage 1
+    assert staged_reward(1, 4, 0.5) == pytest.approx(0.375)
+    with pytest.raises(ValueError, match="stage"):
+        staged_reward(3, 3, 0.5)
