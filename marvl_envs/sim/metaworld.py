@@ -101,7 +101,13 @@ class MetaWorldAdapter(SimAdapter):
         elif not self._seeded:
             self.env.seed(int(np.random.SeedSequence().generate_state(1)[0] >> 1))
             self._seeded = True
-        obs, _ = self.env.reset()
+        self.env.reset()
+        # Meta-World's reset_model moves bodies via model.body(...).pos without mj_forward, so its
+        # reset observation (and a frame rendered now) show the previous layout for several tasks
+        # (drawer, dial, faucet, lever, windows). Recompute both from the real state.
+        mujoco.mj_forward(self.env.model, self.env.data)
+        self.env._prev_obs = self.env._get_curr_obs_combined_no_goal()
+        obs = self.env._get_obs()
         self._obs = self._init_obs = np.asarray(obs, dtype=np.float64)
         self._info = {"success": 0.0, "near_object": 0.0, "grasp_success": 0.0, "unscaled_reward": 0.0}
         self._steps = 0

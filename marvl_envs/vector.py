@@ -1,0 +1,127 @@
+"""A batched vector env: N sub-envs in this process, one encoder forward for all their frames.
+
+``gym.make_vec("MARVL-drawer-open-v0", num_envs=8)`` uses this (the ids register it as their
+``vector_entry_point``; ``vectorization_mode="sync"/"async"`` still give Gymnasium's own). Per step:
+every sub-env simulates and renders, the N frames go through the encoder in one batch, then every
+sub-env computes its reward from its embedding. The encoder is a per-process singleton, so 8
+sub-envs hold one model, and all sub-envs share one CTS calibrator (one threshold).
+
+Autoreset follows Gymnasium 1.x's default, ``AutoresetMode.NEXT_STEP``: the step after a sub-env's
+episode ends resets that sub-env and returns its first observation, with reward 0 and
+terminated = truncated = False.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector.utils import batch_space, concatenate, create_empty_array
+
+from marvl_envs.env import MarvlEnv
+
+
+class MarvlVectorEnv(VectorEnv):
+    """N :class:`MarvlEnv` sub-envs with batched encoding.
+
+    Example:
+        >>> import gymnasium as gym, marvl_envs
+        >>> envs = gym.make_vec("MARVL-drawer-open-v0", num_envs=2, reward="sparse")
+        >>> obs, info = envs.reset(seed=0)
+        >>> obs.shape
+        (2, 39)
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "autoreset_mode": AutoresetMode.NEXT_STEP}
+
+    def __init__(self, num_envs: int, max_episode_steps: int | None = None, **env_kwargs: Any) -> None:
+        if num_envs < 1:
+            raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+        self.envs = [MarvlEnv(**env_kwargs) for _ in range(num_envs)]
+        first = self.envs[0]
+        if max_episode_steps is not None:
+            for env in self.envs:
+                env.max_episode_steps = min(env.max_episode_steps, int(max_episode_steps))
+        if first.reward_model is not None:  # one threshold for all sub-envs
+            shared = first.reward_model.calibrator
+            for env in self.envs[1:]:
+                assert env.reward_model is not None
+                env.reward_model.pipeline.calibrator = shared
+        self.num_envs = num_envs
+        self.single_observation_space = first.observation_space
+        self.single_action_space = first.action_space
+        self.observation_space = batch_space(self.single_observation_space, num_envs)
+        self.action_space = batch_space(self.single_action_space, num_envs)
+        self.render_mode = first.render_mode
+        self.spec = None
+        self._autoreset = np.zeros(num_envs, dtype=bool)
+        self._obs = create_empty_array(self.single_observation_space, n=num_envs, fn=np.zeros)
+
+    @property
+    def encoder(self) -> Any:
+        model = self.envs[0].reward_model
+        return None if model is None else model.encoder
+
+    def reset(
+        self, *, seed: int | list[int | None] | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[Any, dict[str, Any]]:
+        if seed is None or isinstance(seed, int):
+            seeds: list[int | None] = [None if seed is None else seed + i for i in range(self.num_envs)]
+        else:
+            seeds = list(seed)
+            if len(seeds) != self.num_envs:
+                raise ValueError(f"reset got {len(seeds)} seeds for {self.num_envs} sub-envs")
+        if seed is not None:
+            self._np_random_seed = seed  # type: ignore[assignment]
+        infos: dict[str, Any] = {}
+        observations = []
+        for i, (env, s) in enumerate(zip(self.envs, seeds, strict=True)):
+            obs, info = env.reset(seed=s, options=options)
+            observations.append(obs)
+            infos = self._add_info(infos, info, i)
+        self._autoreset[:] = False
+        self._obs = concatenate(self.single_observation_space, observations, self._obs)
+        return self._obs.copy() if isinstance(self._obs, np.ndarray) else self._obs, infos
+
+    def step(self, actions: Any) -> tuple[Any, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
+        actions = list(gym.vector.utils.iterate(self.action_space, actions))
+        rewards = np.zeros(self.num_envs, dtype=np.float64)
+        terminated = np.zeros(self.num_envs, dtype=bool)
+        truncated = np.zeros(self.num_envs, dtype=bool)
+        observations: list[Any] = [None] * self.num_envs
+        infos: dict[str, Any] = {}
+        partials: dict[int, dict[str, Any]] = {}
+        for i, (env, action) in enumerate(zip(self.envs, actions, strict=True)):
+            if self._autoreset[i]:
+                observations[i], info = env.reset()
+                infos = self._add_info(infos, info, i)
+            else:
+                partials[i] = env.step_simulation(action)
+        embeddings = self._encode([p["frame"] for p in partials.values()]) if self.encoder is not None else None
+        for j, (i, partial) in enumerate(partials.items()):
+            emb = None if embeddings is None else embeddings[j]
+            observations[i], rewards[i], terminated[i], truncated[i], info = self.envs[i].finish_step(partial, emb)
+            infos = self._add_info(infos, info, i)
+        self._autoreset = terminated | truncated
+        self._obs = concatenate(self.single_observation_space, observations, self._obs)
+        obs = self._obs.copy() if isinstance(self._obs, np.ndarray) else self._obs
+        return obs, rewards, terminated, truncated, infos
+
+    def _encode(self, frames: list[np.ndarray]) -> np.ndarray | None:
+        if not frames:
+            return None
+        return self.encoder.encode_images(np.stack(frames))
+
+    def render(self) -> tuple[np.ndarray, ...] | None:
+        return tuple(env.render() for env in self.envs) if self.render_mode == "rgb_array" else None
+
+    def close_extras(self, **kwargs: Any) -> None:
+        for env in self.envs:
+            env.close()
+
+
+def make_vector_env(num_envs: int = 1, **kwargs: Any) -> MarvlVectorEnv:
+    """``vector_entry_point`` of every MARVL id (gymnasium passes the id's kwargs + the user's)."""
+    return MarvlVectorEnv(num_envs=num_envs, **kwargs)
