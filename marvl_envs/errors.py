@@ -21,7 +21,7 @@ class UnknownChoiceError(MarvlError):
 def closest_first(value: str, choices: Iterable[str]) -> list[str]:
     """Valid choices sorted with the closest matches to ``value`` first (then alphabetically)."""
     choices = sorted(set(choices))
-    close = difflib.get_close_matches(value, choices, n=len(choices), cutoff=0.5)
+    close = difflib.get_close_matches(value, choices, n=max(1, len(choices)), cutoff=0.5)
     return close + [c for c in choices if c not in close]
 
 

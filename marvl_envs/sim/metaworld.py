@@ -7,6 +7,8 @@ Facts about metaworld 3.1.1 this adapter exists to handle:
 - Two envs rendering through Gymnasium's shared MujocoRenderer corrupt each other's frames, so
   every adapter owns a ``mujoco.Renderer`` of its own.
 - The corner cameras render rotated by 180 degrees (declared as ``rotate`` in the registry).
+- Its reset observation is computed before ``mj_forward``, so it shows the previous layout.
+- The goal is hidden (zeros) by default; we make it observable, as the paper's setting does.
 """
 
 from __future__ import annotations
@@ -79,6 +81,11 @@ class MetaWorldAdapter(SimAdapter):
         self.env._freeze_rand_vec = False
         self.env._set_task_called = True
         self.env.seeded_rand_vec = True
+        # Goal observable, as in Meta-World's MT1/"goal_observable" benchmark and the paper's FuRL code:
+        # the scripted experts read the goal from obs[-3:], and with it hidden (zeros, then clipped to a
+        # zero-width box) push, reach, assembly, sweep, ... never succeed.
+        self.env._partially_observable = False
+        self.env.__dict__.pop("sawyer_observation_space", None)  # cached with the hidden-goal bounds
         self.max_episode_steps = int(self.env.max_path_length)
         dim = self.env.observation_space.shape[0]
         self.observation_space = spaces.Box(-np.inf, np.inf, shape=(dim,), dtype=np.float32)
