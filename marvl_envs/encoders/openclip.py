@@ -1,0 +1,239 @@
+"""OpenCLIP backbones: ``openclip:<arch>@<tag | path | random>`` (imports torch + open_clip).
+
+A pretrained tag is loaded from the local Hugging Face cache with no network at all; when it is
+not cached we probe the hub once (~3 s timeout) and fail fast with :class:`BackboneUnavailable`
+instead of letting huggingface_hub retry for minutes.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import difflib
+import logging
+import os
+import threading
+import urllib.error
+import urllib.request
+import warnings
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+import open_clip
+import torch
+from PIL import Image
+
+from .base import BackboneError, BackboneUnavailable, Encoder
+from .spec import BackboneSpec
+
+PROBE_TIMEOUT_S = 3.0
+RANDOM_SEED = 0  # "@random" weights are seeded so every process builds the same model
+
+_FIXES = (
+    "to fix, either:\n"
+    "  (1) run once on a machine with network access to fill the Hugging Face cache "
+    "(~/.cache/huggingface, or $HF_HOME), then copy that cache here;\n"
+    "  (2) point at a local weights file: openclip:{arch}@/path/to/open_clip_pytorch_model.bin;\n"
+    "  (3) use the offline backbone 'mini' (or 'tiny-random' for tests), e.g. MARVL_BACKBONE=mini"
+)
+
+
+class OpenClipEncoder(Encoder):
+    """Wraps an open_clip model with its own eval transform and tokenizer."""
+
+    def __init__(
+        self,
+        model: torch.nn.Module,
+        preprocess: Callable[[Image.Image], torch.Tensor],
+        tokenizer: Callable[[list[str]], torch.Tensor],
+        *,
+        spec: str,
+        embed_dim: int,
+        device: str = "cpu",
+        precision: str = "fp32",
+        max_batch: int = 64,
+    ) -> None:
+        super().__init__(spec=spec, embed_dim=embed_dim, device=device, precision=precision, max_batch=max_batch)
+        # Weights stay fp32; bf16/fp16 come from autocast so LayerNorm/softmax keep fp32 accuracy.
+        self.model = model.to(self.device).eval().requires_grad_(False)
+        self.preprocess = preprocess
+        self.tokenizer = tokenizer
+        self._dtype = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}[self.precision]
+
+    def _autocast(self) -> Any:
+        dev = "cuda" if self.device.startswith("cuda") else "cpu"
+        return torch.autocast(dev, dtype=self._dtype or torch.bfloat16, enabled=self._dtype is not None)
+
+    def preprocess_images(self, images: np.ndarray) -> torch.Tensor:
+        """uint8 (N, H, W, 3) -> float (N, 3, S, S) exactly as open_clip's eval transform does it.
+
+        A torch batched resize was measured *slower* than PIL on CPU here (bench/bench_encoder.py),
+        and PIL is the transform the weights were trained with, so we keep it.
+        """
+        return torch.stack([self.preprocess(Image.fromarray(np.ascontiguousarray(f))) for f in images])
+
+    def _encode_image_batch(self, images: np.ndarray) -> np.ndarray:
+        batch = self.preprocess_images(images).to(self.device)
+        with torch.inference_mode(), self._autocast():
+            feats = self.model.encode_image(batch)
+        return feats.float().cpu().numpy()
+
+    def _encode_text_batch(self, texts: list[str]) -> np.ndarray:
+        tokens = self.tokenizer(texts).to(self.device)
+        with torch.inference_mode(), self._autocast():
+            feats = self.model.encode_text(tokens)
+        return feats.float().cpu().numpy()
+
+
+def _closest(word: str, options: list[str], n: int = 8) -> str:
+    best = difflib.get_close_matches(word, options, n=n, cutoff=0.0)
+    more = f", ... ({len(options)} in all)" if len(options) > n else ""
+    return ", ".join(best) + more
+
+
+def _check_arch(arch: str) -> None:
+    from .tiny import ensure_tiny_arch  # our own small arch (marvl-tiny) is valid everywhere
+
+    ensure_tiny_arch()
+    models = open_clip.list_models()
+    if arch not in models:
+        raise BackboneError(f"unknown open_clip arch {arch!r}; closest: {_closest(arch, models)}")
+
+
+def _hub_cache_dir() -> str:
+    # Read at call time (huggingface_hub reads HF_HOME only once, at its import).
+    for var in ("HF_HUB_CACHE", "HUGGINGFACE_HUB_CACHE"):
+        if os.environ.get(var):
+            return os.path.expanduser(os.environ[var])
+    home = os.environ.get("HF_HOME") or os.path.join(os.environ.get("XDG_CACHE_HOME") or "~/.cache", "huggingface")
+    return os.path.join(os.path.expanduser(home), "hub")
+
+
+def _hub_files(hf_hub: str) -> tuple[str, list[str]]:
+    """open_clip's ``org/repo/filename`` -> (repo id, files in the order open_clip tries them)."""
+    from open_clip.constants import HF_SAFE_WEIGHTS_NAME, HF_WEIGHTS_NAME
+
+    repo_id, filename = os.path.split(hf_hub)
+    filename = filename or HF_WEIGHTS_NAME
+    if filename == HF_WEIGHTS_NAME:
+        return repo_id, [HF_SAFE_WEIGHTS_NAME, filename]
+    if filename.endswith((".bin", ".pth")):
+        return repo_id, [filename[:-4] + ".safetensors", filename]
+    return repo_id, [filename]
+
+
+def _cached_weights(cfg: dict[str, Any]) -> str | None:
+    if cfg.get("hf_hub"):
+        from huggingface_hub import try_to_load_from_cache
+
+        repo_id, files = _hub_files(cfg["hf_hub"])
+        for name in files:
+            hit = try_to_load_from_cache(repo_id, name, cache_dir=_hub_cache_dir())
+            if isinstance(hit, str) and os.path.isfile(hit):
+                return hit
+        return None
+    url = cfg.get("url", "")  # url-only tags: open_clip caches them in ~/.cache/clip
+    path = os.path.join(os.path.expanduser("~/.cache/clip"), os.path.basename(url))
+    return path if url and os.path.isfile(path) else None
+
+
+def _reachable(url: str, timeout: float = PROBE_TIMEOUT_S) -> bool:
+    """True if an HTTP server answers at ``url`` within ``timeout`` (any status counts)."""
+    result: list[bool] = []
+
+    def probe() -> None:
+        try:
+            urllib.request.urlopen(urllib.request.Request(url, method="HEAD"), timeout=timeout).close()
+            result.append(True)
+        except urllib.error.HTTPError:
+            result.append(True)  # the server (not a proxy or resolver) answered
+        except Exception:
+            result.append(False)
+
+    # A thread bounds the whole probe: DNS lookups ignore socket timeouts.
+    t = threading.Thread(target=probe, daemon=True)
+    t.start()
+    t.join(timeout + 0.5)
+    return bool(result and result[0])
+
+
+def _hub_offline() -> bool:
+    return os.environ.get("HF_HUB_OFFLINE", "").strip().lower() in ("1", "true", "yes", "on")
+
+
+def _create(arch: str, pretrained: str | None, device: str, **kw: Any) -> tuple[torch.nn.Module, Callable]:
+    model, _, preprocess = open_clip.create_model_and_transforms(arch, pretrained=pretrained, device=device, **kw)
+    return model, preprocess
+
+
+@contextlib.contextmanager
+def _quiet_open_clip() -> Any:
+    log = logging.getLogger("open_clip.factory")
+    old = log.level
+    log.setLevel(logging.ERROR)
+    try:
+        yield
+    finally:
+        log.setLevel(old)
+
+
+def _load_tag(arch: str, tag: str, device: str) -> tuple[torch.nn.Module, Callable]:
+    cfg = open_clip.get_pretrained_cfg(arch, tag)
+    if not cfg:
+        tags = open_clip.list_pretrained_tags_by_model(arch) or ["(none: use a weights file or 'random')"]
+        raise BackboneError(f"unknown pretrained tag {tag!r} for open_clip arch {arch!r}; valid: {_closest(tag, tags)}")
+    spec = f"openclip:{arch}@{tag}"
+    path = _cached_weights(cfg)
+    if path is not None:
+        # Load the cached file directly (no hub call at all) with the tag's preprocessing, as open_clip would.
+        if cfg.get("quick_gelu", False) != open_clip.get_model_config(arch).get("quick_gelu", False):
+            warnings.warn(f"{spec}: tag was trained with quick_gelu={cfg.get('quick_gelu')}", stacklevel=3)
+        pp = {f"image_{k}": cfg.get(k) for k in ("mean", "std", "interpolation", "resize_mode")}
+        return _create(arch, path, device, **pp)
+    where = "the Hugging Face cache " + _hub_cache_dir() if cfg.get("hf_hub") else "~/.cache/clip"
+    endpoint = os.environ.get("HF_ENDPOINT", "https://huggingface.co") if cfg.get("hf_hub") else cfg["url"]
+    if _hub_offline() or not _reachable(endpoint):
+        why = "HF_HUB_OFFLINE is set" if _hub_offline() else f"{endpoint} is unreachable"
+        raise BackboneUnavailable(
+            f"{spec}: weights are not in {where} and {why}.\n" + _FIXES.format(arch=arch)
+        ) from None
+    try:
+        return _create(arch, tag, device, cache_dir=_hub_cache_dir() if cfg.get("hf_hub") else None)
+    except Exception as e:  # reachable but the download failed (proxy, auth, rate limit, disk)
+        raise BackboneUnavailable(f"{spec}: download failed: {e}\n" + _FIXES.format(arch=arch)) from e
+
+
+def load_openclip(
+    arch: str, weights: str, *, seed: int = RANDOM_SEED
+) -> tuple[torch.nn.Module, Callable, Callable, int]:
+    """Build (model on CPU, eval transform, tokenizer, embed_dim) for ``arch`` with ``weights``."""
+    _check_arch(arch)
+    kind = BackboneSpec("openclip", arch, weights).weights_kind
+    # Init runs under a forked, seeded CPU RNG: "@random" is identical in every process, and the
+    # caller's global RNG (RL seeding) is untouched whatever the weights.
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        if kind == "random":
+            with _quiet_open_clip():  # its "initialized randomly" warning is what we asked for
+                model, preprocess = _create(arch, None, "cpu", pretrained_text=False)
+        elif kind == "path":
+            path = os.path.abspath(os.path.expanduser(weights))
+            if not os.path.isfile(path):
+                raise BackboneUnavailable(f"openclip:{arch}@{weights}: weights file not found: {path}")
+            try:
+                model, preprocess = _create(arch, path, "cpu")
+            except Exception as e:
+                raise BackboneError(f"openclip:{arch}: could not load weights file {path}: {e}") from e
+        else:
+            model, preprocess = _load_tag(arch, weights, "cpu")
+    embed_dim = int(open_clip.get_model_config(arch)["embed_dim"])
+    return model, preprocess, open_clip.get_tokenizer(arch), embed_dim
+
+
+def build_openclip_encoder(parsed: BackboneSpec, *, device: str, precision: str) -> OpenClipEncoder:
+    """Factory for the ``openclip`` kind (see :func:`marvl_envs.encoders.get_encoder`)."""
+    assert parsed.arch is not None and parsed.weights is not None
+    model, preprocess, tokenizer, dim = load_openclip(parsed.arch, parsed.weights)
+    return OpenClipEncoder(
+        model, preprocess, tokenizer, spec=str(parsed), embed_dim=dim, device=device, precision=precision
+    )

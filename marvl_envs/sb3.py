@@ -1,0 +1,76 @@
+"""Stable-Baselines3 integration: a VecEnv that encodes all sub-env frames in one batch.
+
+Example:
+    >>> from stable_baselines3 import SAC
+    >>> from marvl_envs.sb3 import make_sb3_vec_env
+    >>> venv = make_sb3_vec_env("MARVL-drawer-open-v0", n_envs=4, backbone="mini")  # doctest: +SKIP
+    >>> SAC("MlpPolicy", venv).learn(10_000)  # doctest: +SKIP
+
+SB3's own ``make_vec_env("MARVL-drawer-open-v0", n_envs=4)`` works too (one encoder forward per
+sub-env per step); this one batches the forward and shares one CTS threshold, as ``gym.make_vec`` does.
+SB3 semantics: a finished sub-env is reset in the same step, its last observation is in
+``info["terminal_observation"]`` and ``info["TimeLimit.truncated"]`` marks truncation.
+"""
+
+from __future__ import annotations
+
+from copy import deepcopy
+from typing import Any
+
+import numpy as np
+from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecMonitor
+
+from marvl_envs import catalog
+from marvl_envs.env import MarvlEnv
+
+
+class MarvlBatchedVecEnv(DummyVecEnv):
+    """DummyVecEnv over raw :class:`MarvlEnv` sub-envs with one batched encoder forward per step."""
+
+    envs: list[MarvlEnv]  # type: ignore[assignment]
+
+    def __init__(self, n_envs: int, **env_kwargs: Any) -> None:
+        super().__init__([lambda: MarvlEnv(**env_kwargs) for _ in range(n_envs)])
+        first = self.envs[0]
+        if first.reward_model is not None:  # one threshold for all sub-envs
+            for env in self.envs[1:]:
+                assert env.reward_model is not None
+                env.reward_model.pipeline.calibrator = first.reward_model.calibrator
+
+    def step_wait(self) -> Any:
+        partials = [env.step_simulation(action) for env, action in zip(self.envs, self.actions, strict=True)]
+        model = self.envs[0].reward_model
+        embeddings = model.encode([p["frame"] for p in partials]) if model is not None else [None] * self.num_envs
+        for i, (env, partial) in enumerate(zip(self.envs, partials, strict=True)):
+            obs, self.buf_rews[i], terminated, truncated, self.buf_infos[i] = env.finish_step(partial, embeddings[i])
+            self.buf_dones[i] = terminated or truncated
+            self.buf_infos[i]["TimeLimit.truncated"] = truncated and not terminated
+            if self.buf_dones[i]:
+                self.buf_infos[i]["terminal_observation"] = obs
+                obs, self.reset_infos[i] = env.reset()
+            self._save_obs(i, obs)
+        return self._obs_from_buf(), np.copy(self.buf_rews), np.copy(self.buf_dones), deepcopy(self.buf_infos)
+
+
+def make_sb3_vec_env(
+    env_id: str, n_envs: int = 1, seed: int | None = None, monitor: bool = True, **env_kwargs: Any
+) -> VecEnv:
+    """An SB3 VecEnv for a MARVL id; ``env_kwargs`` are the options of ``gym.make``.
+
+    With ``monitor=True`` it is wrapped in ``VecMonitor`` so SB3 logs episode return, length and
+    success rate (from ``info["is_success"]``).
+    """
+    import marvl_envs  # noqa: F401 - registers the ids
+
+    task, camera = catalog.id_target(env_id) if env_id in catalog.env_ids() else (None, None)
+    if task is None:
+        from marvl_envs.errors import unknown_choice
+
+        raise unknown_choice("env id", env_id, catalog.env_ids())
+    kwargs = {"task": task, "camera": camera, **env_kwargs}
+    venv: VecEnv = MarvlBatchedVecEnv(n_envs, **kwargs)
+    if seed is not None:
+        venv.seed(seed)
+    if monitor:
+        venv = VecMonitor(venv, info_keywords=("is_success",))
+    return venv
