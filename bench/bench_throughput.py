@@ -64,8 +64,10 @@ def single_env(backbone: str, steps: int, precision: str) -> None:
         + timed(sim.render, steps)
         + timed(lambda: encoder.encode_images(frame[None]), steps)
     )
-    print(f"1. single env ({precision}): {1 / per_step:.2f} steps/s; floor {1 / floor:.2f} steps/s; "
-          f"ratio {floor / per_step:.2f} (goal >= 0.9)")  # fmt: skip
+    print(
+        f"1. single env ({precision}): {1 / per_step:.2f} steps/s; floor {1 / floor:.2f} steps/s; "
+        f"ratio {floor / per_step:.2f} (goal >= 0.9)"
+    )
     env.close()
 
 
@@ -97,14 +99,23 @@ def vector_vs_hand(backbone: str, steps: int, num_envs: int, device: str) -> Non
     for e in raw:
         e.close()
     precision = "bf16" if device == "cpu" or torch.cuda.is_available() else "fp32"
-    envs = gym.make_vec(f"MARVL-{TASK}-v0", num_envs=num_envs, backbone=backbone, precision=precision,
-                        device=device, calibration_steps=10)  # fmt: skip
+    envs = gym.make_vec(
+        f"MARVL-{TASK}-v0",
+        num_envs=num_envs,
+        backbone=backbone,
+        precision=precision,
+        device=device,
+        calibration_steps=10,
+    )
     envs.reset(seed=0)
     actions = np.zeros((num_envs, 4), dtype=np.float32)
     ours = timed(lambda: envs.step(actions), max(3, steps // 4))
     envs.close()
-    print(f"2. {num_envs} envs on {device}: batched vector env ({precision}, render fast) {num_envs / ours:.2f} env-steps/s; "
-          f"by hand (default render, fp32 per env) {num_envs / hand:.2f} env-steps/s; ratio {hand / ours:.2f}x (goal >= 4x)")  # fmt: skip
+    print(
+        f"2. {num_envs} envs on {device}: batched vector env ({precision}, render fast) "
+        f"{num_envs / ours:.2f} env-steps/s; by hand (default render, fp32 per env) "
+        f"{num_envs / hand:.2f} env-steps/s; ratio {hand / ours:.2f}x (goal >= 4x)"
+    )
 
 
 def peak_rss(num_envs: int, backbone: str) -> float:
@@ -149,7 +160,8 @@ def encoder_costs(backbone: str, device: str, steps: int) -> None:
         cells = []
         for precision in precisions:
             enc = get_encoder(backbone, device=device, precision=precision)
-            cells.append(f"{precision} {timed(lambda e=enc: e.encode_images(images), max(3, steps // 8)) / batch * 1000:.1f}")
+            seconds = timed(lambda e=enc, x=images: e.encode_images(x), max(3, steps // 8))
+            cells.append(f"{precision} {seconds / batch * 1000:.1f}")
         rows.append(f"batch {batch}: " + ", ".join(cells) + " ms/image")
     print(f"4b. encoder {backbone} on {device}: " + "; ".join(rows))
 

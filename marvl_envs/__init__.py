@@ -20,8 +20,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 if os.environ["MUJOCO_GL"] in ("egl", "osmesa"):
     os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
 
-from marvl_envs import catalog  # noqa: E402
-from marvl_envs.errors import MarvlError, RegistryError, UnknownChoiceError  # noqa: E402
+from marvl_envs import catalog
+from marvl_envs.errors import MarvlError, RegistryError, UnknownChoiceError
 
 __version__ = "0.1.0"
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 import os
 import re
 from pathlib import Path
+from typing import Any
 
 from tqdm.auto import tqdm
 
@@ -38,9 +39,9 @@ def calibrate(
 
     from marvl_envs.reward.calibration import save_calibration
 
-    kwargs = {"calibration_steps": steps} if steps else {}
+    kwargs: dict[str, Any] = {"calibration_steps": steps} if steps else {}
     env = gym.make(env_id, backbone=backbone, reward=reward, **kwargs)
-    base = env.unwrapped
+    base: Any = env.unwrapped
     model = getattr(base, "reward_model", None)
     if model is None or not model.mode.gated:
         raise MarvlError(f"reward mode {reward!r} has no CTS gate to calibrate; use marvl, tdp+cts, ...")

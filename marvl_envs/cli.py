@@ -103,7 +103,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("env_id")
     p.add_argument("--steps", type=int, default=None, help="calibration steps (default: the registry's, 10000)")
     p.add_argument("--backbone", help="encoder spec (default $MARVL_BACKBONE or the paper's CLIP)")
-    p.add_argument("--out", type=Path, help="output JSON (default: the user cache, where envs look with calibration='auto')")
+    p.add_argument(
+        "--out", type=Path, help="output JSON (default: the user cache, where envs look with calibration='auto')"
+    )
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=cmd_calibrate)
 

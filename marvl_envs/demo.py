@@ -23,7 +23,7 @@ def rollout(env_id: str, seed: int, **make_kwargs: Any) -> dict[str, Any]:
     import gymnasium as gym
 
     env = gym.make(env_id, **make_kwargs)
-    base = env.unwrapped
+    base: Any = env.unwrapped
     model = base.reward_model
     if model is not None and model.mode.gated and not model.calibrator.ready:
         # CTS needs its threshold before it lets any reward through: calibrate on random actions
@@ -48,8 +48,14 @@ def rollout(env_id: str, seed: int, **make_kwargs: Any) -> dict[str, Any]:
     return result
 
 
-def run_demo(env_id: str, backbone: str = "mini", out_dir: Path = Path("marvl-demo"), seed: int = 0,
-             reward: str = "marvl", calibration_steps: int = 500) -> dict[str, Path]:  # fmt: skip
+def run_demo(
+    env_id: str,
+    backbone: str = "mini",
+    out_dir: Path = Path("marvl-demo"),
+    seed: int = 0,
+    reward: str = "marvl",
+    calibration_steps: int = 500,
+) -> dict[str, Path]:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -62,7 +68,7 @@ def run_demo(env_id: str, backbone: str = "mini", out_dir: Path = Path("marvl-de
         for mode in modes
     }
     main = runs[reward]
-    base = main["env"].unwrapped
+    base: Any = main["env"].unwrapped
     task = base.task_spec
     records = main["records"]
     steps = np.arange(1, len(records) + 1)
@@ -76,10 +82,10 @@ def run_demo(env_id: str, backbone: str = "mini", out_dir: Path = Path("marvl-de
     ax.plot(steps, (dense - dense.min()) / span, "g--", alpha=0.6, label="backend dense reward (scaled)")
     for t, r in zip(steps, records, strict=True):
         if r.get("stage_advanced"):
-            ax.axvline(t, color="orange", ls="--", alpha=0.8)
+            ax.axvline(float(t), color="orange", ls="--", alpha=0.8)
     first_success = next((t for t, r in zip(steps, records, strict=True) if r["is_success"]), None)
     if first_success is not None:
-        ax.axvline(first_success, color="k", ls=":", label="success")
+        ax.axvline(float(first_success), color="k", ls=":", label="success")
     ax.set_xlabel("step of the scripted expert")
     ax.set_ylabel("r_vlm")
     ax.set_title(f"{env_id} / backbone {backbone}: {task.instruction}")
@@ -93,8 +99,9 @@ def run_demo(env_id: str, backbone: str = "mini", out_dir: Path = Path("marvl-de
     reg = catalog.registry()
     cameras = [reg.camera(task.name, c) for c in reg.task_cameras(task.name)]
     moments = sorted({0, len(records) // 3, 2 * len(records) // 3, len(records)})
-    fig, axes = plt.subplots(len(cameras), len(moments), figsize=(2.2 * len(moments), 2.3 * len(cameras)),
-                             squeeze=False)  # fmt: skip
+    fig, axes = plt.subplots(
+        len(cameras), len(moments), figsize=(2.2 * len(moments), 2.3 * len(cameras)), squeeze=False
+    )
     sim = base.sim
     for c, moment in enumerate(moments):
         sim.set_state(main["states"][moment])

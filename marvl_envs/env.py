@@ -17,10 +17,11 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
+from gymnasium import spaces
 
 from marvl_envs import catalog
 from marvl_envs.errors import MarvlError, unknown_choice
-from marvl_envs.registry import REWARD_PARAMS, RENDER_QUALITIES, CameraSpec, TaskSpec, camera_from_mapping
+from marvl_envs.registry import RENDER_QUALITIES, REWARD_PARAMS, CameraSpec, TaskSpec, camera_from_mapping
 from marvl_envs.reward.modes import MODES, RewardMode, get_mode, resolve_params
 from marvl_envs.sim.base import SimAdapter
 
@@ -70,7 +71,8 @@ class MarvlEnv(gym.Env):
             ``patience``, ``calibration_steps``.
     """
 
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 30}
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 30}  # noqa: RUF012 - gymnasium's convention
+    action_space: spaces.Box
 
     def __init__(
         self,
@@ -110,12 +112,24 @@ class MarvlEnv(gym.Env):
                 valid = [*sorted(set(REWARD_PARAMS) - {"mode"}), *_MAKE_OPTIONS]
                 raise unknown_choice("option", key, valid, "these are gym.make keyword arguments")
         self._init_kwargs = dict(
-            task=task, camera=camera, reward=reward, backbone=backbone, render_mode=render_mode,
-            render_quality=render_quality, image_size=image_size, observation=observation,
-            terminate_on_success=terminate_on_success, invalid_action=invalid_action, goal_mode=goal_mode,
-            calibration=calibration, device=device, precision=precision, **reward_params,
-        )  # fmt: skip
-        self.image_size = tuple(image_size or suite.image_size)
+            task=task,
+            camera=camera,
+            reward=reward,
+            backbone=backbone,
+            render_mode=render_mode,
+            render_quality=render_quality,
+            image_size=image_size,
+            observation=observation,
+            terminate_on_success=terminate_on_success,
+            invalid_action=invalid_action,
+            goal_mode=goal_mode,
+            calibration=calibration,
+            device=device,
+            precision=precision,
+            **reward_params,
+        )
+        height, width = image_size or suite.image_size
+        self.image_size = (int(height), int(width))
         self.terminate_on_success = bool(terminate_on_success)
         self.invalid_action = invalid_action
         self.sim_render_quality, self.observation_form = quality, observation
@@ -131,9 +145,14 @@ class MarvlEnv(gym.Env):
             from marvl_envs.reward.vlm import VlmReward
 
             self.reward_model = VlmReward.build(
-                env=self, backbone=backbone, goal_mode=goal_mode or self.task_spec.goal_mode,
-                calibration=calibration, device=device, precision=precision, overrides=reward_params,
-            )  # fmt: skip
+                env=self,
+                backbone=backbone,
+                goal_mode=goal_mode or self.task_spec.goal_mode,
+                calibration=calibration,
+                device=device,
+                precision=precision,
+                overrides=reward_params,
+            )
             self.params = self.reward_model.params
         else:
             self.params = resolve_params(reg.reward, self.task_spec.reward, reward_params)
@@ -164,7 +183,7 @@ class MarvlEnv(gym.Env):
         # one backend seed per episode, drawn from our own RNG: reproducible from reset(seed=...) and
         # lets a scratch simulator rebuild this episode's exact initial state (episode goals)
         episode_seed = int(self.np_random.integers(0, 2**31 - 1))
-        obs, backend_info = self.sim.reset(episode_seed)
+        obs, _ = self.sim.reset(episode_seed)
         self.episode_seed = episode_seed
         self._steps, self._needs_reset = 0, False
         info: dict[str, Any] = {"is_success": False, "success": 0.0}
@@ -244,8 +263,9 @@ class MarvlEnv(gym.Env):
     def close(self) -> None:
         if getattr(self, "sim", None) is not None:
             self.sim.close()
-        if getattr(self, "reward_model", None) is not None:
-            self.reward_model.close()
+        model = getattr(self, "reward_model", None)
+        if model is not None:
+            model.close()
 
     # --- pickling (async vector envs, multiprocessing) -----------------------------------------------------------
     def __getstate__(self) -> dict[str, Any]:
@@ -262,9 +282,20 @@ class MarvlEnv(gym.Env):
 
 
 _MAKE_OPTIONS = (
-    "camera", "reward", "backbone", "render_mode", "render_quality", "image_size", "observation",
-    "terminate_on_success", "invalid_action", "goal_mode", "calibration", "device", "precision",
-)  # fmt: skip
+    "camera",
+    "reward",
+    "backbone",
+    "render_mode",
+    "render_quality",
+    "image_size",
+    "observation",
+    "terminate_on_success",
+    "invalid_action",
+    "goal_mode",
+    "calibration",
+    "device",
+    "precision",
+)
 
 
 def goals_root() -> Path:

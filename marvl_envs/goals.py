@@ -109,8 +109,10 @@ def load_fixed_goals(task: TaskSpec, camera: CameraSpec, root: Path | None = Non
             raise GoalError(f"{what}: {manifest_path} is not valid JSON ({exc}); {fix}") from None
         texts = [s["text"] for s in manifest.get("stages", [])]
         if texts != [s.text for s in task.stages]:
-            raise GoalError(f"{what}: {manifest_path} was made for stages {texts}, the registry declares "
-                            f"{[s.text for s in task.stages]}; {fix}")  # fmt: skip
+            raise GoalError(
+                f"{what}: {manifest_path} was made for stages {texts}, the registry declares "
+                f"{[s.text for s in task.stages]}; {fix}"
+            )
 
     def shipped(entry: dict[str, Any], label: str) -> np.ndarray:
         image = read_png(folder / entry["file"], f"{what}, {label}")
@@ -163,9 +165,7 @@ def oracle_goal_frames(
             f"task {task.name!r}, seed {seed}: the oracle did not reach stage {len(steps)} ({missing.text!r}, "
             f"until {missing.until.text!r}) within {limit} steps"
         )
-    return {
-        c.name: GoalFrames(start[c.name], tuple(frames[c.name]), tuple(steps), len(steps)) for c in cameras
-    }
+    return {c.name: GoalFrames(start[c.name], tuple(frames[c.name]), tuple(steps), len(steps)) for c in cameras}
 
 
 def write_goal_set(
@@ -185,10 +185,16 @@ def write_goal_set(
         "image_shape": list(frames.start.shape),
         "start": {"file": "start.png", "step": 0, "sha256": image_sha256(frames.start)},
         "stages": [
-            {"index": i, "text": s.text, "until": s.until.text, "file": f"stage-{i}.png", "step": frames.steps[i],
-             "sha256": image_sha256(frames.stages[i])}
+            {
+                "index": i,
+                "text": s.text,
+                "until": s.until.text,
+                "file": f"stage-{i}.png",
+                "step": frames.steps[i],
+                "sha256": image_sha256(frames.stages[i]),
+            }
             for i, s in enumerate(task.stages)
-        ],  # fmt: skip
+        ],
     }
     atomic_write(folder / MANIFEST, (json.dumps(manifest, indent=2) + "\n").encode())
     return folder

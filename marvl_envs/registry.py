@@ -165,11 +165,12 @@ class Registry:
                     f"{task.source}: tasks.{task.name}.suite: unknown suite {task.suite!r}; "
                     f"declared: {closest_first(task.suite, self.suites)}"
                 )
-            for cam in task.cameras or ():
-                if cam not in self.cameras.get(task.suite, {}):
+            for camera_name in task.cameras or ():
+                if camera_name not in self.cameras.get(task.suite, {}):
+                    declared = closest_first(camera_name, self.cameras.get(task.suite, {}))
                     raise RegistryError(
-                        f"{task.source}: tasks.{task.name}.cameras: unknown camera {cam!r}; "
-                        f"declared for {task.suite}: {closest_first(cam, self.cameras.get(task.suite, {}))}"
+                        f"{task.source}: tasks.{task.name}.cameras: unknown camera {camera_name!r}; "
+                        f"declared for {task.suite}: {declared}"
                     )
             _check_task_signals(task, self.suites[task.suite].backend)
 
@@ -239,9 +240,7 @@ def _check_keys(
     prefix = f"{name}." if name else ""
     for key in entry:
         if key not in allowed:
-            raise RegistryError(
-                f"{where}: {prefix}{key}: unknown key; allowed keys: {closest_first(key, allowed)}"
-            )
+            raise RegistryError(f"{where}: {prefix}{key}: unknown key; allowed keys: {closest_first(key, allowed)}")
     for key in required:
         if key not in entry:
             raise RegistryError(f"{where}: {prefix}{key}: missing required key")
@@ -298,7 +297,9 @@ def _parse_suite(name: str, entry: Mapping[str, Any], where: str) -> SuiteSpec:
         backend=_choice(entry["backend"], BACKENDS, where, f"{entry_name}.backend"),
         default_camera=entry["default_camera"],
         image_size=(int(size[0]), int(size[1])),
-        render_quality=_choice(entry.get("render_quality", "fast"), RENDER_QUALITIES, where, f"{entry_name}.render_quality"),
+        render_quality=_choice(
+            entry.get("render_quality", "fast"), RENDER_QUALITIES, where, f"{entry_name}.render_quality"
+        ),
         baseline=entry.get("baseline", "robot arm"),
         max_episode_steps=_positive_int(entry, "max_episode_steps", where, entry_name),
         source=where,
@@ -316,9 +317,21 @@ def _positive_int(entry: Mapping[str, Any], key: str, where: str, entry_name: st
 _CAMERA_KEYS: dict[str, dict[str, type | tuple[type, ...]]] = {
     "named": {"kind": str, "model_camera": str, "rotate": int},
     "pose": {"kind": str, "position": list, "lookat": list, "fovy": float, "rotate": int},
-    "orbit": {"kind": str, "target": list, "distance": float, "yaw": float, "pitch": float, "roll": float, "rotate": int},
+    "orbit": {
+        "kind": str,
+        "target": list,
+        "distance": float,
+        "yaw": float,
+        "pitch": float,
+        "roll": float,
+        "rotate": int,
+    },
 }
-_CAMERA_REQUIRED = {"named": ("model_camera",), "pose": ("position", "lookat"), "orbit": ("target", "distance", "yaw", "pitch")}
+_CAMERA_REQUIRED = {
+    "named": ("model_camera",),
+    "pose": ("position", "lookat"),
+    "orbit": ("target", "distance", "yaw", "pitch"),
+}
 
 
 def _parse_camera(suite: str, name: str, entry: Mapping[str, Any], where: str) -> CameraSpec:
@@ -454,5 +467,7 @@ def backend_signals(backend: str, backend_task: str) -> frozenset[str]:
 
     by_gym_id = {gym_id: task for task, gym_id in PANDA_GYM_IDS.items()}
     if backend_task not in by_gym_id:
-        raise ConditionError(f"unknown Panda-Gym task {backend_task!r}; valid: {closest_first(backend_task, by_gym_id)}")
+        raise ConditionError(
+            f"unknown Panda-Gym task {backend_task!r}; valid: {closest_first(backend_task, by_gym_id)}"
+        )
     return PANDA_SIGNALS[by_gym_id[backend_task]]

@@ -34,7 +34,7 @@ class MarvlVectorEnv(VectorEnv):
         (2, 39)
     """
 
-    metadata = {"render_modes": ["rgb_array"], "autoreset_mode": AutoresetMode.NEXT_STEP}
+    metadata = {"render_modes": ["rgb_array"], "autoreset_mode": AutoresetMode.NEXT_STEP}  # noqa: RUF012
 
     def __init__(self, num_envs: int, max_episode_steps: int | None = None, **env_kwargs: Any) -> None:
         if num_envs < 1:
@@ -57,7 +57,7 @@ class MarvlVectorEnv(VectorEnv):
         self.render_mode = first.render_mode
         self.spec = None
         self._autoreset = np.zeros(num_envs, dtype=bool)
-        self._obs = create_empty_array(self.single_observation_space, n=num_envs, fn=np.zeros)
+        self._obs: Any = create_empty_array(self.single_observation_space, n=num_envs, fn=np.zeros)
 
     @property
     def encoder(self) -> Any:
@@ -114,7 +114,7 @@ class MarvlVectorEnv(VectorEnv):
             return None
         return self.encoder.encode_images(np.stack(frames))
 
-    def render(self) -> tuple[np.ndarray, ...] | None:
+    def render(self) -> Any:
         return tuple(env.render() for env in self.envs) if self.render_mode == "rgb_array" else None
 
     def close_extras(self, **kwargs: Any) -> None:

@@ -75,13 +75,13 @@ class OpenClipEncoder(Encoder):
     def _encode_image_batch(self, images: np.ndarray) -> np.ndarray:
         batch = self.preprocess_images(images).to(self.device)
         with torch.inference_mode(), self._autocast():
-            feats = self.model.encode_image(batch)
+            feats = self.model.encode_image(batch)  # type: ignore[operator]  # nn.Module attribute
         return feats.float().cpu().numpy()
 
     def _encode_text_batch(self, texts: list[str]) -> np.ndarray:
         tokens = self.tokenizer(texts).to(self.device)
         with torch.inference_mode(), self._autocast():
-            feats = self.model.encode_text(tokens)
+            feats = self.model.encode_text(tokens)  # type: ignore[operator]
         return feats.float().cpu().numpy()
 
 

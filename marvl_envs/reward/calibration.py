@@ -104,7 +104,8 @@ class CalibrationKey:
 
     def _flat(self) -> dict[str, Any]:
         fields = {f: getattr(self, f) for f in ("task", "camera", "backbone", "mode")}
-        return fields | {f"params.{k}": v for k, v in self.params}
+        items: tuple[tuple[str, Any], ...] = tuple(self.params)  # type: ignore[arg-type]  # sorted in __post_init__
+        return fields | {f"params.{k}": v for k, v in items}
 
 
 def save_calibration(

@@ -104,7 +104,7 @@ class RewardPipeline:
         calibrating = False
         if self.mode.gated:
             calibrating = not self.calibrator.ready
-            if calibrating:
+            if calibrating and scores is not None:
                 self.calibrator.add(scores)
             theta = self.theta
             r_stage = 0.0 if theta is None else float(cts_gate(score, float(theta[stage_before]), self.params.kappa))

@@ -30,8 +30,8 @@ from marvl_envs.sim.metaworld_signals import METAWORLD_SIGNALS, metaworld_signal
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # headless; must be set before mujoco is first imported
 
-import mujoco  # noqa: E402
-from metaworld.env_dict import ALL_V3_ENVIRONMENTS  # noqa: E402
+import mujoco
+from metaworld.env_dict import ALL_V3_ENVIRONMENTS
 
 # render quality -> (MSAA samples off, shadows off, reflections off); see README "Render quality"
 RENDER_SETTINGS = {
@@ -76,7 +76,7 @@ class MetaWorldAdapter(SimAdapter):
         super().__init__(task, suite, camera, image_size)
         if task.backend_task not in ALL_V3_ENVIRONMENTS:
             raise unknown_choice("Meta-World task", task.backend_task, ALL_V3_ENVIRONMENTS, "check backend_task")
-        self.env = ALL_V3_ENVIRONMENTS[task.backend_task]()
+        self.env: Any = ALL_V3_ENVIRONMENTS[task.backend_task]()
         # Unfreeze per-reset task variation and make it follow env.seed() (Meta-World's own recipe for MT1).
         self.env._freeze_rand_vec = False
         self.env._set_task_called = True
@@ -87,7 +87,8 @@ class MetaWorldAdapter(SimAdapter):
         self.env._partially_observable = False
         self.env.__dict__.pop("sawyer_observation_space", None)  # cached with the hidden-goal bounds
         self.max_episode_steps = int(self.env.max_path_length)
-        dim = self.env.observation_space.shape[0]
+        backend_space: Any = self.env.observation_space
+        dim = backend_space.shape[0]
         self.observation_space = spaces.Box(-np.inf, np.inf, shape=(dim,), dtype=np.float32)
         self.action_space = spaces.Box(-1.0, 1.0, shape=self.env.action_space.shape, dtype=np.float32)
         self.signal_names = METAWORLD_SIGNALS
@@ -136,7 +137,7 @@ class MetaWorldAdapter(SimAdapter):
     def make_oracle(self) -> Callable[[], np.ndarray]:
         from metaworld.policies import ENV_POLICY_MAP  # Meta-World's scripted expert for every v3 task
 
-        policy = ENV_POLICY_MAP[self.task.backend_task]()
+        policy: Any = ENV_POLICY_MAP[self.task.backend_task]()  # type: ignore[abstract]
         return lambda: np.clip(policy.get_action(self._obs), -1.0, 1.0).astype(np.float32)
 
     def signals(self) -> dict[str, float]:

@@ -17,7 +17,9 @@ STATE_SIGNALS = ("tcp_to_obj", "obj_lift", "obj_moved", "gripper_opening", "step
 METAWORLD_SIGNALS = frozenset(INFO_SIGNALS + STATE_SIGNALS)
 
 
-def metaworld_signals(env: Any, obs: np.ndarray, info: dict[str, Any], init_obs: np.ndarray, step: int) -> dict[str, float]:
+def metaworld_signals(
+    env: Any, obs: np.ndarray, info: dict[str, Any], init_obs: np.ndarray, step: int
+) -> dict[str, float]:
     """Signals after ``step`` steps; ``init_obs`` is the observation returned by reset."""
     signals = {key: float(info.get(key, 0.0)) for key in INFO_SIGNALS}
     obj, obj0 = np.asarray(obs[4:7]), np.asarray(init_obs[4:7])

@@ -45,10 +45,10 @@ class PandaAdapter(SimAdapter):
         wrapped = gym.make(
             task.backend_task, render_mode="rgb_array", renderer="Tiny", render_width=width, render_height=height
         )
-        self.env = wrapped.unwrapped
+        self.env: Any = wrapped.unwrapped  # panda_gym's RobotTaskEnv
         self.max_episode_steps = int(gym.spec(task.backend_task).max_episode_steps or 50)
         self.observation = observation
-        backend_space = self.env.observation_space
+        backend_space: Any = self.env.observation_space
         if observation == "flat":
             dim = backend_space["observation"].shape[0] + backend_space["desired_goal"].shape[0]
             self.observation_space = spaces.Box(-np.inf, np.inf, shape=(dim,), dtype=np.float32)
@@ -76,7 +76,7 @@ class PandaAdapter(SimAdapter):
         return self._format(obs), dict(self._info)
 
     def step(self, action: np.ndarray) -> tuple[Any, dict[str, Any]]:
-        obs, reward, _, _, info = self.env.step(np.asarray(action, dtype=np.float32))
+        obs, _, _, _, info = self.env.step(np.asarray(action, dtype=np.float32))
         self._obs = obs
         self._info = {"is_success": bool(info.get("is_success", False)), "dense_reward": self._dense(obs)}
         self._steps += 1
