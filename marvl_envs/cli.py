@@ -89,7 +89,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("target", help="env id, task name, or 'all'")
     p.add_argument("--camera", nargs="+", help="only these cameras (default: every declared camera)")
     p.add_argument("--seed", type=int, default=0, help="oracle rollout seed (default 0)")
-    p.add_argument("--retries", type=int, default=5, help="further seeds to try when the oracle fails (default 5)")
+    p.add_argument("--retries", type=int, default=10, help="further seeds to try when the oracle fails (default 10)")
     p.add_argument("--out", type=Path, help="goals folder to write (default: the package's goals/)")
     p.set_defaults(func=cmd_goals)
 

@@ -21,7 +21,7 @@ def generate(
     tasks: Sequence[str],
     cameras: Sequence[str] | None = None,
     seed: int = 0,
-    retries: int = 5,
+    retries: int = 10,
     root: Path | None = None,
 ) -> list[Path]:
     """Write goal sets for ``tasks`` x their cameras (or only ``cameras``); returns the folders."""

@@ -32,6 +32,8 @@ from marvl_envs.errors import MarvlError
 from marvl_envs.registry import CameraSpec, TaskSpec
 
 MANIFEST = "manifest.json"
+# consecutive stage boundaries closer than this many steps would give near-identical goal images
+MIN_STAGE_GAP = 3
 
 
 class GoalError(MarvlError):
@@ -148,17 +150,22 @@ def oracle_goal_frames(
     start = {c.name: adapter.render(c) for c in cameras}
     frames: dict[str, list[np.ndarray]] = {c.name: [] for c in cameras}
     steps: list[int] = []
-    limit = max_steps or adapter.max_episode_steps
+    limit = max_steps or adapter.max_rollout_steps
     for step in range(1, limit + 1):
         adapter.step(oracle())
         signals = adapter.signals()
-        # several stages may end on the same step only if their conditions all hold; take them in order
-        while len(steps) < len(task.stages) and task.stages[len(steps)].until.holds(signals):
+        # at most one stage ends per step, in order
+        if task.stages[len(steps)].until.holds(signals):
+            if steps and step - steps[-1] < MIN_STAGE_GAP:
+                raise GoalError(
+                    f"task {task.name!r}, seed {seed}: stage {len(steps)} ({task.stages[len(steps)].text!r}) ends "
+                    f"{step - steps[-1]} step(s) after stage {len(steps) - 1}; its goal image would not differ"
+                )
             for c in cameras:
                 frames[c.name].append(adapter.render(c))
             steps.append(step)
-        if len(steps) == len(task.stages):
-            break
+            if len(steps) == len(task.stages):
+                break
     if len(steps) < len(task.stages):
         missing = task.stages[len(steps)]
         raise GoalError(

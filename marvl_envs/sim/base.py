@@ -22,6 +22,8 @@ class SimAdapter(ABC):
     observation_space: spaces.Space
     action_space: spaces.Box
     max_episode_steps: int
+    # how long an oracle rollout for goal images may run (the backend may allow more than an episode)
+    max_rollout_steps: int
     signal_names: frozenset[str]
 
     def __init__(self, task: TaskSpec, suite: SuiteSpec, camera: CameraSpec, image_size: tuple[int, int]) -> None:

@@ -87,6 +87,7 @@ class MetaWorldAdapter(SimAdapter):
         self.env._partially_observable = False
         self.env.__dict__.pop("sawyer_observation_space", None)  # cached with the hidden-goal bounds
         self.max_episode_steps = int(self.env.max_path_length)
+        self.max_rollout_steps = self.max_episode_steps  # Meta-World refuses to step past max_path_length
         backend_space: Any = self.env.observation_space
         dim = backend_space.shape[0]
         self.observation_space = spaces.Box(-np.inf, np.inf, shape=(dim,), dtype=np.float32)

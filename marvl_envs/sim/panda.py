@@ -16,7 +16,13 @@ from gymnasium import spaces
 from marvl_envs.errors import unknown_choice
 from marvl_envs.registry import CameraSpec, SuiteSpec, TaskSpec
 from marvl_envs.sim.base import SimAdapter, rotate_upright
-from marvl_envs.sim.panda_oracles import PANDA_GYM_IDS, PANDA_SIGNALS, make_panda_oracle, panda_signals
+from marvl_envs.sim.panda_oracles import (
+    PANDA_GYM_IDS,
+    PANDA_SIGNALS,
+    make_panda_env,
+    make_panda_oracle,
+    panda_signals,
+)
 
 OBSERVATION_FORMS = ("flat", "dict")
 
@@ -31,8 +37,7 @@ class PandaAdapter(SimAdapter):
         observation: str = "flat",
     ) -> None:
         super().__init__(task, suite, camera, image_size)
-        import gymnasium as gym
-        import panda_gym  # noqa: F401 - registers the Panda ids
+        import gymnasium as gym  # noqa: F401 - used for gym.spec below
 
         by_gym_id = {gym_id: name for name, gym_id in PANDA_GYM_IDS.items()}
         if task.backend_task not in by_gym_id:
@@ -41,12 +46,14 @@ class PandaAdapter(SimAdapter):
             raise unknown_choice("observation form", observation, OBSERVATION_FORMS)
         self.panda_task = by_gym_id[task.backend_task]
         height, width = image_size
-        # Tiny is PyBullet's CPU renderer: works with no display and no GL
-        wrapped = gym.make(
-            task.backend_task, render_mode="rgb_array", renderer="Tiny", render_width=width, render_height=height
+        # Tiny is PyBullet's CPU renderer: works with no display and no GL. make_panda_env also repairs
+        # flip (its texture is missing from the panda-gym 3.0.7 wheel; its goal ignores reset(seed=)).
+        wrapped = make_panda_env(
+            self.panda_task, render_mode="rgb_array", renderer="Tiny", render_width=width, render_height=height
         )
         self.env: Any = wrapped.unwrapped  # panda_gym's RobotTaskEnv
         self.max_episode_steps = int(gym.spec(task.backend_task).max_episode_steps or 50)
+        self.max_rollout_steps = 4 * self.max_episode_steps  # the unwrapped env has no time limit
         self.observation = observation
         backend_space: Any = self.env.observation_space
         if observation == "flat":
