@@ -37,7 +37,7 @@ class PandaAdapter(SimAdapter):
         observation: str = "flat",
     ) -> None:
         super().__init__(task, suite, camera, image_size)
-        import gymnasium as gym  # noqa: F401 - used for gym.spec below
+        import gymnasium as gym
 
         by_gym_id = {gym_id: name for name, gym_id in PANDA_GYM_IDS.items()}
         if task.backend_task not in by_gym_id:
