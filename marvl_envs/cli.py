@@ -76,6 +76,18 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    from marvl_envs.policy_eval import evaluate_on_cameras, format_table
+
+    results = evaluate_on_cameras(
+        args.model, args.env_id, episodes=args.episodes, seed=args.seed, reward=args.reward,
+        backbone=args.backbone, out_dir=args.out,
+    )  # fmt: skip
+    print(format_table(results))
+    print(f"wrote {args.out / 'camera_eval.json'} and {args.out / 'camera_eval.png'}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="marvl", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -116,6 +128,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="marvl-demo", help="output folder")
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=cmd_demo)
+
+    p = sub.add_parser("evaluate", help="run a trained SB3 policy on every camera variant of its task")
+    p.add_argument("model", type=Path, help="SB3 model .zip (SAC, TD3 or PPO)")
+    p.add_argument("env_id", help="the id it was trained on (its task's cameras are evaluated)")
+    p.add_argument("--episodes", type=int, default=10)
+    p.add_argument("--seed", type=int, default=1000, help="first episode seed (held out from training seeds)")
+    p.add_argument("--reward", default="marvl", help="reward mode whose r_vlm is reported per camera")
+    p.add_argument("--backbone", help="encoder spec (default $MARVL_BACKBONE or the paper's CLIP)")
+    p.add_argument("--out", type=Path, default=Path("marvl-evaluate"))
+    p.set_defaults(func=cmd_evaluate)
     return parser
 
 
