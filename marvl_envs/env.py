@@ -21,7 +21,14 @@ from gymnasium import spaces
 
 from marvl_envs import catalog
 from marvl_envs.errors import MarvlError, unknown_choice
-from marvl_envs.registry import RENDER_QUALITIES, REWARD_PARAMS, CameraSpec, TaskSpec, camera_from_mapping
+from marvl_envs.registry import (
+    BACKEND_CAMERA_KINDS,
+    RENDER_QUALITIES,
+    REWARD_PARAMS,
+    CameraSpec,
+    TaskSpec,
+    camera_from_mapping,
+)
 from marvl_envs.reward.modes import MODES, RewardMode, get_mode, resolve_params
 from marvl_envs.sim.base import SimAdapter
 
@@ -170,7 +177,14 @@ class MarvlEnv(gym.Env):
                 raise unknown_choice(f"camera for task {self.task_spec.name!r}", camera, names)
             return reg.camera(self.task_spec.name, camera)
         if isinstance(camera, Mapping):
-            return camera_from_mapping(suite, "inline", dict(camera), "gym.make(camera=...)")
+            spec = camera_from_mapping(suite, "inline", dict(camera), "gym.make(camera=...)")
+            backend = reg.suites[suite].backend
+            if spec.kind not in BACKEND_CAMERA_KINDS[backend]:
+                raise MarvlError(
+                    f"camera={dict(camera)!r}: a {spec.kind!r} pose does not exist for {backend}; give "
+                    + ("position/lookat/fovy" if backend == "metaworld" else "target/distance/yaw/pitch")
+                )
+            return spec
         raise MarvlError(f"camera: expected a camera name or a pose dict, got {type(camera).__name__}")
 
     @property
@@ -183,7 +197,7 @@ class MarvlEnv(gym.Env):
         # one backend seed per episode, drawn from our own RNG: reproducible from reset(seed=...) and
         # lets a scratch simulator rebuild this episode's exact initial state (episode goals)
         episode_seed = int(self.np_random.integers(0, 2**31 - 1))
-        obs, _ = self.sim.reset(episode_seed)
+        obs, _ = self.sim.reset(episode_seed, fresh=seed is not None)
         self.episode_seed = episode_seed
         self._steps, self._needs_reset = 0, False
         info: dict[str, Any] = {"is_success": False, "success": 0.0}

@@ -145,7 +145,7 @@ def oracle_goal_frames(
 
     Raises GoalError naming the task and the first stage the oracle did not reach.
     """
-    adapter.reset(seed)
+    adapter.reset(seed, fresh=True)
     oracle = adapter.make_oracle()
     start = {c.name: adapter.render(c) for c in cameras}
     frames: dict[str, list[np.ndarray]] = {c.name: [] for c in cameras}

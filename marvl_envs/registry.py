@@ -36,6 +36,8 @@ BACKENDS = ("metaworld", "panda")
 CAMERA_KINDS = ("named", "pose", "orbit")
 GOAL_MODES = ("fixed", "episode")
 RENDER_QUALITIES = ("full", "no-msaa", "fast")
+BACKEND_CAMERA_KINDS = {"metaworld": ("named", "pose"), "panda": ("orbit",)}
+BACKEND_MAX_STEPS = {"metaworld": 500}
 # reward parameters a registry (and make()) may set; value = expected type
 REWARD_PARAMS: dict[str, type | tuple[type, ...]] = {
     "mode": str,
@@ -173,15 +175,35 @@ class Registry:
                         f"declared for {task.suite}: {declared}"
                     )
             _check_task_signals(task, self.suites[task.suite].backend)
+            steps = task.max_episode_steps or self.suites[task.suite].max_episode_steps
+            limit = BACKEND_MAX_STEPS.get(self.suites[task.suite].backend)
+            if steps is not None and limit is not None and steps > limit:
+                raise RegistryError(
+                    f"{task.source}: tasks.{task.name}.max_episode_steps: {steps} is more than the backend "
+                    f"allows ({limit}: Meta-World refuses to step past its max_path_length)"
+                )
+        for suite_name, cams in self.cameras.items():
+            backend = self.suites[suite_name].backend
+            for cam in cams.values():
+                if cam.kind not in BACKEND_CAMERA_KINDS[backend]:
+                    raise RegistryError(
+                        f"{cam.source}: cameras.{suite_name}.{cam.name}.kind: {cam.kind!r} cameras do not exist "
+                        f"for {backend}; expected one of {list(BACKEND_CAMERA_KINDS[backend])}"
+                    )
 
     def task_cameras(self, task: str) -> tuple[str, ...]:
         spec = self.tasks[task]
         return spec.cameras or tuple(self.cameras.get(spec.suite, {}))
 
+    def default_camera(self, task: str) -> str:
+        """The suite's default camera, or the task's first camera when its list leaves that one out."""
+        spec = self.tasks[task]
+        default = self.suites[spec.suite].default_camera
+        return default if spec.cameras is None or default in spec.cameras else spec.cameras[0]
+
     def camera(self, task: str, name: str | None) -> CameraSpec:
         spec = self.tasks[task]
-        name = name or self.suites[spec.suite].default_camera
-        return self.cameras[spec.suite][name]
+        return self.cameras[spec.suite][name or self.default_camera(task)]
 
 
 def load_file(path: str | Path) -> Registry:
@@ -460,8 +482,12 @@ def _check_task_signals(task: TaskSpec, backend: str) -> None:
 def backend_signals(backend: str, backend_task: str) -> frozenset[str]:
     """Signal names a backend reports for a task (numpy-only modules: no simulator is imported)."""
     if backend == "metaworld":
-        from marvl_envs.sim.metaworld_signals import METAWORLD_SIGNALS
+        from marvl_envs.sim.metaworld_signals import METAWORLD_SIGNALS, METAWORLD_TASKS
 
+        if backend_task not in METAWORLD_TASKS:
+            raise ConditionError(
+                f"unknown Meta-World task {backend_task!r}; valid: {closest_first(backend_task, METAWORLD_TASKS)[:8]}"
+            )
         return METAWORLD_SIGNALS
     from marvl_envs.sim.panda_oracles import PANDA_GYM_IDS, PANDA_SIGNALS
 

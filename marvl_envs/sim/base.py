@@ -31,8 +31,11 @@ class SimAdapter(ABC):
         self.image_size = image_size
 
     @abstractmethod
-    def reset(self, seed: int | None) -> tuple[Any, dict[str, Any]]:
-        """Start an episode; ``seed`` (when given) fixes the backend's initial-state randomness."""
+    def reset(self, seed: int | None, fresh: bool = False) -> tuple[Any, dict[str, Any]]:
+        """Start an episode; ``seed`` (when given) fixes the backend's initial-state randomness.
+
+        ``fresh``: the episode must not depend on earlier ones (the user seeded this reset).
+        """
 
     @abstractmethod
     def step(self, action: np.ndarray) -> tuple[Any, dict[str, Any]]:

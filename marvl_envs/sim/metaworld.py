@@ -103,7 +103,7 @@ class MetaWorldAdapter(SimAdapter):
         _LIVE_ADAPTERS.add(self)
 
     # --- episode -------------------------------------------------------------------------------------------------
-    def reset(self, seed: int | None) -> tuple[np.ndarray, dict[str, Any]]:
+    def reset(self, seed: int | None, fresh: bool = False) -> tuple[np.ndarray, dict[str, Any]]:
         if seed is not None:
             self.env.seed(int(seed))
             self._seeded = True

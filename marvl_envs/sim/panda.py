@@ -48,10 +48,12 @@ class PandaAdapter(SimAdapter):
         height, width = image_size
         # Tiny is PyBullet's CPU renderer: works with no display and no GL. make_panda_env also repairs
         # flip (its texture is missing from the panda-gym 3.0.7 wheel; its goal ignores reset(seed=)).
-        wrapped = make_panda_env(
-            self.panda_task, render_mode="rgb_array", renderer="Tiny", render_width=width, render_height=height
+        self._make_env = lambda: (
+            make_panda_env(
+                self.panda_task, render_mode="rgb_array", renderer="Tiny", render_width=width, render_height=height
+            ).unwrapped
         )
-        self.env: Any = wrapped.unwrapped  # panda_gym's RobotTaskEnv
+        self.env: Any = self._make_env()  # panda_gym's RobotTaskEnv
         self.max_episode_steps = int(gym.spec(task.backend_task).max_episode_steps or 50)
         self.max_rollout_steps = 4 * self.max_episode_steps  # the unwrapped env has no time limit
         self.observation = observation
@@ -69,13 +71,21 @@ class PandaAdapter(SimAdapter):
         self._init_obs: dict[str, np.ndarray] = {}
         self._info: dict[str, Any] = {}
         self._steps = 0
+        self._dirty = False  # stepped or reset since the simulator was built
 
     def _format(self, obs: dict[str, np.ndarray]) -> Any:
         if self.observation == "flat":
             return np.concatenate([obs["observation"], obs["desired_goal"]]).astype(np.float32)
         return {k: np.asarray(v, dtype=np.float32) for k, v in obs.items()}
 
-    def reset(self, seed: int | None) -> tuple[Any, dict[str, Any]]:
+    def reset(self, seed: int | None, fresh: bool = False) -> tuple[Any, dict[str, Any]]:
+        if fresh and self._dirty:
+            # PyBullet keeps solver/contact caches across panda-gym's resets (neither zeroing velocities
+            # nor restoreState clears them), so an episode after another one drifts ~5e-4 from a fresh
+            # env's. An explicitly seeded reset rebuilds the simulator to be exactly reproducible.
+            self.env.close()
+            self.env = self._make_env()
+        self._dirty = True
         obs, info = self.env.reset(seed=None if seed is None else int(seed))
         self._obs, self._init_obs = obs, {k: np.array(v) for k, v in obs.items()}
         self._info = {"is_success": bool(info.get("is_success", False))}

@@ -1,0 +1,229 @@
+"""``evaluate_reward``: how well each reward mode tracks task progress, for one backbone (``marvl eval-reward``).
+
+For every task x camera, with every frame rendered and encoded once and replayed through one reward
+pipeline per mode (the env's own ``RewardPipeline`` and stage embeddings):
+
+1. **calibration**: ``calibration_steps`` seeded random-action steps fill each mode's CTS calibrator
+   (ungated modes get a threshold too, used only by the false-positive metric);
+2. **oracle**: the scripted expert on each held-out seed, until first success + 10 steps (or the episode
+   limit): Spearman of r_vlm with time progress and with the dense reward, and the drop fraction
+   (definitions in :mod:`marvl_envs.evaluation.metrics`); ``dense`` is scored as a reference mode;
+3. **random policy** on the same seeds (``random_steps`` steps): false-positive rate of gated r_stage
+   (ungated: r_vlm scaled to its oracle range) above 0.5 on steps without task progress;
+4. **camera switch** along the same oracle rollouts: the camera cycles through the task's cameras every
+   ``switch_every`` steps (paper Appendix E.2) and the curve is compared with the fixed-camera one;
+5. **separability**: cos(final goal image, instruction) over tasks, per camera, with top-1 accuracy.
+
+Writes ``out_dir/eval.json`` and PNGs (``curves-<task>.png``, ``spearman.png``, ``switch-<task>.png``,
+``similarity-<camera>.png``).
+
+Example:
+    >>> from pathlib import Path
+    >>> result = evaluate_reward("tiny-random", ["reach"], ["corner2"], [100], Path("/tmp/ev"),
+    ...                          calibration_steps=30)  # doctest: +SKIP
+    >>> print(summary_table(result))  # doctest: +SKIP
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from marvl_envs.evaluation.report import summary_table
+
+DEFAULT_MODES = ("clip", "vlmrm", "tdp", "tdp+cts", "marvl")
+PAPER_TASKS = (
+    "button-press-topdown",
+    "door-open",
+    "drawer-open",
+    "push",
+    "window-open",
+    "window-close",
+    "drawer-close",
+    "reach",
+)
+CALIBRATION_SEED = 1_000_000  # calibration episodes use seeds from here: never one of the evaluated seeds
+
+
+def _cameras_for(task: str, cameras: Sequence[str] | None, held_out: Sequence[str]) -> list[str]:
+    from marvl_envs import catalog
+    from marvl_envs.errors import unknown_choice
+
+    reg = catalog.registry()
+    declared = reg.task_cameras(task)
+    if cameras is None:  # the suite's default camera, plus the backbone's held-out cameras this task has
+        return list(dict.fromkeys([reg.camera(task, None).name, *(c for c in held_out if c in declared)]))
+    chosen = [c for c in cameras if c in declared]
+    if not chosen:
+        raise unknown_choice(f"camera for task {task!r}", cameras[0], declared)
+    return chosen
+
+
+def _backbone_held_out(encoder: Any) -> list[str]:
+    # the mini backbone records the cameras its training never rendered (config.json "held_out")
+    config = getattr(encoder, "config", None)
+    if isinstance(config, dict):
+        return list(config.get("held_out", {}).get("cameras", []))
+    return []
+
+
+def evaluate_reward(
+    backbone: str,
+    tasks: Sequence[str],
+    cameras: Sequence[str] | None,
+    seeds: Sequence[int],
+    out_dir: Path,
+    modes: Sequence[str] = DEFAULT_MODES,
+    calibration_steps: int = 500,
+    random_steps: int = 100,
+    switch_every: int = 5,
+    switch_cameras: Sequence[str] | None = None,
+    held_out_cameras: Sequence[str] | None = None,
+    calibration_seed: int = CALIBRATION_SEED,
+    device: str | None = None,
+    figures: bool = True,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Evaluate every reward mode of ``backbone`` on ``tasks`` x ``cameras`` x ``seeds``; see the module doc.
+
+    Args:
+        cameras: camera names (each task uses those it declares); None: each task's default camera plus
+            the backbone's held-out cameras.
+        switch_cameras: the cycle for the camera-switch test (default: all the task's declared cameras).
+        held_out_cameras: cameras reported apart as "held-out" (default: those the backbone's config lists).
+        figures: write the PNGs (eval.json is always written).
+
+    Returns the dict written to ``out_dir/eval.json``.
+    """
+    from tqdm.auto import tqdm
+
+    from marvl_envs import catalog
+    from marvl_envs.encoders import get_encoder, resolve_backbone
+    from marvl_envs.errors import MarvlError, unknown_choice
+    from marvl_envs.evaluation.harness import evaluate_task, separability
+    from marvl_envs.evaluation.report import summarise, versions, write_json
+    from marvl_envs.reward.modes import MODES, resolve_params
+
+    t0 = time.perf_counter()
+    reg = catalog.registry()
+    modes = [m for m in dict.fromkeys(modes) if m != "dense"]  # dense is always scored, as the reference
+    for m in modes:
+        if m not in MODES or not MODES[m].uses_vlm:
+            raise unknown_choice("reward mode to evaluate", m, [k for k, v in MODES.items() if v.uses_vlm])
+    for t in tasks:
+        if t not in reg.tasks:
+            raise unknown_choice("task", t, reg.tasks)
+    if not tasks or not seeds:
+        raise MarvlError("evaluate_reward needs at least one task and one seed")
+    if any(calibration_seed <= s < calibration_seed + calibration_steps for s in seeds):
+        raise MarvlError(f"calibration seeds from {calibration_seed} overlap the evaluated seeds {list(seeds)}")
+    spec = resolve_backbone(backbone)
+    encoder = get_encoder(spec, device=device)
+    held = list(held_out_cameras) if held_out_cameras is not None else _backbone_held_out(encoder)
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+
+    per_task: dict[str, Any] = {}
+    task_cameras = {t: _cameras_for(t, cameras, held) for t in tasks}
+    with tqdm(total=len(tasks), desc=f"eval-reward {spec}", unit="task", disable=not progress) as outer:
+        for task in tasks:
+            spec_t = reg.tasks[task]
+            params = resolve_params(
+                reg.reward,
+                spec_t.reward,
+                spec_t.reward_by_backbone.get(spec, {}),
+                {"calibration_steps": calibration_steps},
+            )
+            with tqdm(desc=task, unit="step", leave=False, disable=not progress) as bar:
+                per_task[task] = evaluate_task(
+                    task,
+                    task_cameras[task],
+                    held,
+                    seeds,
+                    encoder,
+                    modes,
+                    params,
+                    calibration_seed,
+                    random_steps,
+                    switch_every,
+                    list(switch_cameras) if switch_cameras else list(reg.task_cameras(task)),
+                    bar.update,
+                )
+            outer.update()
+    all_cameras = list(dict.fromkeys(c for cams in task_cameras.values() for c in cams))
+    sep = {c: separability(encoder, tasks, c) for c in all_cameras}
+    result: dict[str, Any] = {
+        "backbone": spec,
+        "encoder": repr(encoder),
+        "tasks": list(tasks),
+        "cameras": all_cameras,
+        "task_cameras": task_cameras,
+        "held_out_cameras": held,
+        "seeds": list(seeds),
+        "modes": modes,
+        "calibration_steps": calibration_steps,
+        "calibration_seed": calibration_seed,
+        "random_steps": random_steps,
+        "switch_every": switch_every,
+        "definitions": _definitions(),
+        "versions": versions(),
+        "per_task": per_task,
+        "separability": sep,
+        "summary": summarise(per_task, [*modes, "dense"]),
+    }
+    if figures:
+        result["figures"] = _figures(result, out_dir)
+    result["runtime_s"] = round(time.perf_counter() - t0, 1)
+    write_json(result, out_dir / "eval.json")
+    return result
+
+
+def _figures(result: dict[str, Any], out_dir: Path) -> list[str]:
+    from marvl_envs.evaluation import figures as F
+
+    written = []
+    for task, res in result["per_task"].items():
+        cam = next(iter(res["traces"]))
+        trace = res["traces"][cam]
+        written.append(F.reward_curves(task, cam, trace, result["backbone"], out_dir / f"curves-{task}.png"))
+        written.append(F.switch_curves(task, cam, trace, result["switch_every"], out_dir / f"switch-{task}.png"))
+    modes = [*result["modes"], "dense"]
+    table: dict[str, dict[str, float]] = {}
+    summary = result["summary"]
+    rows = {t: g["seen"] for t, g in summary["tasks"].items() if "seen" in g}
+    if "seen" in summary["mean"]:
+        rows["mean"] = summary["mean"]["seen"]
+    if "held_out" in summary["mean"]:
+        rows["mean (held-out cam)"] = summary["mean"]["held_out"]
+    for row, by_mode in rows.items():
+        table[row] = {f"{m}:{k}": by_mode[m][k] for m in modes for k in ("spearman_time", "spearman_dense")}
+    written.append(F.spearman_bars(table, modes, result["backbone"], out_dir / "spearman.png"))
+    for cam, sep in result["separability"].items():
+        if sep["tasks"]:
+            written.append(F.similarity_heatmap(sep, cam, result["backbone"], out_dir / f"similarity-{cam}.png"))
+    return [p.name for p in written]
+
+
+def _definitions() -> dict[str, str]:
+    return {
+        "time_progress": "min(t / first_success_step, 1) for steps t = 1..N of an oracle episode (1 after success)",
+        "dense_progress": "the backend's dense reward info['dense_reward'] at each step",
+        "spearman": "scipy.stats.spearmanr(r_vlm, progress) per episode, mean over seeds; 0 for a constant "
+        "reward, null when progress is constant or the oracle never succeeded (time progress)",
+        "drop_fraction": "#(progress rises strictly and r_vlm drops strictly) / #(progress rises strictly)",
+        "false_positive_rate": "random policy: among steps with dense reward <= its first-step value and no "
+        "success, the fraction with value > 0.5; value = r_stage for gated modes, r_vlm scaled by the "
+        "(min, max) of the same mode's r_vlm over this task/camera's oracle episodes otherwise",
+        "above_theta_rate": "same steps: fraction with the ungated stage score above the mode's calibrated "
+        "theta (equals the false-positive rate for gated modes)",
+        "switch": "oracle rollout re-scored with the camera cycling [fixed, other task cameras...] every "
+        "switch_every steps (goal images and calibration of the fixed camera): mean/max |r_switch - r_fixed|, "
+        "relative = mean / range(r_fixed), Pearson correlation, Spearman of r_switch with time progress",
+        "separability": "cos(final goal image of task i, instruction of task j); top-1 = argmax on the diagonal",
+        "episodes": "oracle: until first success + 10 steps or the episode limit; calibration: random actions",
+    }
+
+
+__all__ = ["DEFAULT_MODES", "PAPER_TASKS", "evaluate_reward", "summary_table"]

@@ -1,0 +1,238 @@
+"""Per-task evaluation: calibrate, roll the oracle (fixed + switching camera) and a random policy, score every mode."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import numpy as np
+
+from marvl_envs import catalog
+from marvl_envs.evaluation import metrics as M
+from marvl_envs.evaluation.rollouts import CameraReward, Curve, Episode, run_episode, switch_camera
+from marvl_envs.registry import CameraSpec
+from marvl_envs.reward.modes import MODES, RewardParams
+
+EXTRA_AFTER_SUCCESS = 10  # oracle episodes end this many steps after the first success
+ORACLE_METRICS = ("spearman_time", "spearman_dense", "drop_fraction_time", "drop_fraction_dense")
+SWITCH_METRICS = ("mean_abs_diff", "max_abs_diff", "relative", "correlation", "spearman_time_switched")
+
+
+def calibration_episodes(
+    env: Any, encoder: Any, cams: Sequence[CameraSpec], steps: int, first_seed: int, on_step: Callable[[], None]
+) -> list[Episode]:
+    """Random-action episodes totalling ``steps`` steps (a new seeded episode whenever one ends)."""
+    episodes: list[Episode] = []
+    remaining, seed = steps, first_seed
+    while remaining > 0:
+        ep = run_episode(
+            env, encoder, seed, "random", lambda t: cams, min(remaining, env.max_episode_steps), None, on_step
+        )
+        episodes.append(ep)
+        remaining -= ep.n_steps
+        seed += 1
+    return episodes
+
+
+def _oracle_metrics(reward: np.ndarray, ep: Episode) -> dict[str, float]:
+    progress = M.time_progress(ep.n_steps, ep.first_success)
+    nan = math.nan
+    return {
+        "spearman_time": M.spearman(reward, progress) if progress is not None else nan,
+        "spearman_dense": M.spearman(reward, ep.dense),
+        "drop_fraction_time": M.drop_fraction(reward, progress) if progress is not None else nan,
+        "drop_fraction_dense": M.drop_fraction(reward, ep.dense),
+    }
+
+
+def _aggregate(per_seed: list[dict[str, float]], keys: Sequence[str]) -> dict[str, Any]:
+    out: dict[str, Any] = {k: M.nanmean([d[k] for d in per_seed]) for k in keys}
+    out["per_seed"] = {k: [d[k] for d in per_seed] for k in keys}
+    return out
+
+
+def evaluate_task(
+    task: str,
+    cameras: Sequence[str],
+    held_out: Sequence[str],
+    seeds: Sequence[int],
+    encoder: Any,
+    modes: Sequence[str],
+    params: RewardParams,
+    calibration_seed: int,
+    random_steps: int,
+    switch_every: int,
+    switch_cameras: Sequence[str],
+    on_step: Callable[[], None],
+) -> dict[str, Any]:
+    """Every metric of one task over ``cameras`` x ``seeds``; also the first seed's curves (``traces``)."""
+    from marvl_envs.env import MarvlEnv
+
+    reg = catalog.registry()
+    env = MarvlEnv(task, reward="sparse")
+    try:
+        specs = {c: reg.camera(task, c) for c in cameras}
+        every_cam = {c: reg.camera(task, c) for c in dict.fromkeys([*cameras, *switch_cameras])}
+        rewards = {c: CameraReward(encoder, env.task_spec, specs[c], modes, params) for c in cameras}
+
+        # 1. calibration (random actions, shared by every mode: same frames, one pipeline per mode)
+        cal = calibration_episodes(
+            env, encoder, list(specs.values()), params.calibration_steps, calibration_seed, on_step
+        )
+        for c in cameras:
+            rewards[c].calibrate([ep.sequence(c) for ep in cal])
+
+        # 2. oracle episodes; each evaluated camera also gets a switching schedule starting from itself
+        cycles = {c: [c, *[s for s in switch_cameras if s != c]] for c in cameras}
+
+        def oracle_cams(t: int) -> list[CameraSpec]:
+            names = (
+                set(cameras) if t == 0 else {*cameras, *(switch_camera(cycles[c], switch_every, t) for c in cameras)}
+            )
+            return [every_cam[n] for n in every_cam if n in names]
+
+        limit = env.max_episode_steps
+        oracle = [
+            run_episode(env, encoder, s, "oracle", oracle_cams, limit, EXTRA_AFTER_SUCCESS, on_step) for s in seeds
+        ]
+        # 3. random-policy episodes (seeded like the oracle's layouts, random actions)
+        rand_cams = list(specs.values())
+        random_eps = [
+            run_episode(env, encoder, s, "random", lambda t: rand_cams, random_steps, None, on_step) for s in seeds
+        ]
+        backend = env.sim.backend_version()
+    finally:
+        env.close()
+
+    result: dict[str, Any] = {
+        "n_stages": len(env.task_spec.stages),
+        "instruction": env.task_spec.instruction,
+        "stages": [s.text for s in env.task_spec.stages],
+        "params": params.as_dict(),
+        "backend": backend,
+        "episodes": {
+            "calibration": [{"seed": e.seed, "steps": e.n_steps} for e in cal],
+            "oracle": [{"seed": e.seed, "steps": e.n_steps, "first_success": e.first_success} for e in oracle],
+            "random": [
+                {
+                    "seed": e.seed,
+                    "steps": e.n_steps,
+                    "no_progress_steps": int(M.no_progress_mask(e.dense, e.success).sum()),
+                }
+                for e in random_eps
+            ],
+        },
+        "cameras": {},
+        "traces": {},
+    }
+    for c in cameras:
+        result["cameras"][c], result["traces"][c] = _camera_metrics(
+            rewards[c], modes, oracle, random_eps, cycles[c], switch_every, c in held_out
+        )
+    return result
+
+
+def _camera_metrics(
+    reward: CameraReward,
+    modes: Sequence[str],
+    oracle: list[Episode],
+    random_eps: list[Episode],
+    cycle: list[str],
+    switch_every: int,
+    held_out: bool,
+) -> tuple[dict[str, Any], dict[str, Any]]:
+    cam = reward.camera.name
+    fixed: dict[str, list[Curve]] = {m: [reward.curve(m, ep.sequence(cam)) for ep in oracle] for m in modes}
+    switched = {
+        m: [reward.curve(m, ep.switched_sequence(cycle, switch_every), fresh=True) for ep in oracle] for m in modes
+    }
+    out: dict[str, Any] = {
+        "held_out": held_out,
+        "theta": {m: _as_list(reward.theta(m)) for m in modes},
+        "oracle": {},
+        "random": {},
+        "switch": {"cycle": cycle, "every": switch_every, "modes": {}},
+    }
+    curves_of: dict[str, list[np.ndarray]] = {m: [cv.r_vlm for cv in fixed[m]] for m in modes}
+    curves_of["dense"] = [ep.dense for ep in oracle]
+    for m, curves in curves_of.items():
+        out["oracle"][m] = _aggregate(
+            [_oracle_metrics(r, ep) for r, ep in zip(curves, oracle, strict=True)], ORACLE_METRICS
+        )
+        if m in fixed and MODES[m].multi_stage:
+            out["oracle"][m]["stage_advances"] = [int(cv.advanced.sum()) for cv in fixed[m]]
+
+    # random policy: gated modes by their gated stage reward, the others by r_vlm scaled to the oracle's range
+    masks = [M.no_progress_mask(ep.dense, ep.success) for ep in random_eps]
+    for m in [*modes, "dense"]:
+        oracle_vals = np.concatenate(curves_of[m]) if curves_of[m] else np.zeros(1)
+        low, high = float(oracle_vals.min()), float(oracle_vals.max())
+        values, above, advances = [], [], 0
+        for ep in random_eps:
+            if m == "dense":
+                values.append(M.range_normalise(ep.dense, low, high))
+                continue
+            cv = reward.curve(m, ep.sequence(cam))
+            values.append(cv.r_stage if MODES[m].gated else M.range_normalise(cv.r_vlm, low, high))
+            theta = reward.theta(m)
+            above.append(cv.score > theta[cv.stage] if theta is not None else np.zeros(len(cv.score), bool))
+            advances += int(cv.advanced.any())
+        mask = np.concatenate(masks) if masks else np.zeros(0, bool)
+        entry: dict[str, Any] = {
+            "false_positive_rate": M.false_positive_rate(np.concatenate(values), mask) if values else math.nan,
+            "normalisation": "r_stage (gated)" if m != "dense" and MODES[m].gated else "oracle-range",
+            "oracle_range": [low, high],
+            "no_progress_steps": int(mask.sum()),
+            "steps": int(mask.size),
+        }
+        if m != "dense":
+            entry["above_theta_rate"] = M.false_positive_rate(np.concatenate(above).astype(float), mask)
+            entry["episodes_with_stage_advance"] = advances
+        out["random"][m] = entry
+
+    for m in modes:
+        per_seed = []
+        for f, s, ep in zip(fixed[m], switched[m], oracle, strict=True):
+            d = M.switch_variation(s.r_vlm, f.r_vlm)
+            progress = M.time_progress(ep.n_steps, ep.first_success)
+            d["spearman_time_switched"] = M.spearman(s.r_vlm, progress) if progress is not None else math.nan
+            per_seed.append(d)
+        out["switch"]["modes"][m] = _aggregate(per_seed, SWITCH_METRICS)
+
+    # first seed's curves, for the figures and for anyone re-plotting from eval.json
+    first = oracle[0]
+    trace: dict[str, Any] = {
+        "seed": first.seed,
+        "first_success": first.first_success,
+        "dense": first.dense.tolist(),
+        "switch_cameras": [switch_camera(cycle, switch_every, t) for t in range(1, first.n_steps + 1)],
+        "modes": {
+            m: {
+                "r_vlm": fixed[m][0].r_vlm.tolist(),
+                "r_switch": switched[m][0].r_vlm.tolist(),
+                "stage_transitions": (np.flatnonzero(fixed[m][0].advanced) + 1).tolist(),
+                "gated": MODES[m].gated,
+            }
+            for m in modes
+        },
+    }
+    return out, trace
+
+
+def _as_list(theta: np.ndarray | None) -> list[float] | None:
+    return None if theta is None else [float(x) for x in theta]
+
+
+def separability(encoder: Any, tasks: Sequence[str], camera: str) -> dict[str, Any]:
+    """cos(final goal image of task i, instruction of task j) over the tasks that declare ``camera``."""
+    from marvl_envs.goals import load_fixed_goals
+
+    reg = catalog.registry()
+    names = [t for t in tasks if camera in reg.task_cameras(t)]
+    if not names:
+        return {"tasks": [], "matrix": [], "top1": {"image_to_text": math.nan, "text_to_image": math.nan}}
+    images = np.stack([load_fixed_goals(reg.tasks[t], reg.camera(t, camera)).stages[-1] for t in names])
+    texts = [reg.tasks[t].instruction for t in names]
+    matrix = M.similarity_matrix(encoder.encode_images(images), encoder.encode_texts(texts))
+    return {"tasks": names, "instructions": texts, "matrix": matrix.tolist(), "top1": M.top1_accuracy(matrix)}

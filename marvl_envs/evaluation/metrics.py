@@ -1,0 +1,150 @@
+"""Reward-quality metrics on per-step sequences: pure numpy/scipy, no simulator, no model.
+
+Definitions (also written into ``eval.json`` under ``definitions``):
+
+- **time progress** of an oracle episode that first succeeds at step T: ``p_t = min(t / T, 1)`` for
+  steps t = 1..N (every step after the first success counts as 1). Undefined when the oracle never succeeds.
+- **dense progress**: the backend's hand-made dense reward ``info["dense_reward"]`` at each step.
+- **Spearman**: ``scipy.stats.spearmanr`` of the reward with a progress; 0.0 when the reward is constant
+  (a reward that never moves carries no progress signal), NaN when progress is constant or < 3 steps.
+- **drop fraction**: among the steps where progress rises strictly (p_t > p_{t-1}), the fraction where the
+  reward drops strictly (r_t < r_{t-1}): how often the reward contradicts progress.
+- **false-positive rate**: among the no-progress steps of random-policy episodes (dense reward not above
+  the episode's first-step value, and no success), the fraction whose reward value is above 0.5.
+- **switch variation**: mean |r_switch - r_fixed| along the same trajectory, its value relative to the
+  fixed curve's range, and the Pearson correlation of the two curves.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+
+def _f64(x: ArrayLike) -> np.ndarray:
+    return np.asarray(x, dtype=np.float64).reshape(-1)
+
+
+def time_progress(n_steps: int, first_success: int | None) -> np.ndarray | None:
+    """``min(t / first_success, 1)`` for t = 1..n_steps; None when the episode never succeeded."""
+    if first_success is None:
+        return None
+    if first_success < 1:
+        raise ValueError(f"first_success is a 1-based step index, got {first_success}")
+    t = np.arange(1, n_steps + 1, dtype=np.float64)
+    return np.minimum(t / float(first_success), 1.0)
+
+
+def spearman(reward: ArrayLike, progress: ArrayLike) -> float:
+    """Spearman rank correlation of reward with progress (0.0 for a constant reward, NaN if undefined)."""
+    r, p = _f64(reward), _f64(progress)
+    if r.shape != p.shape:
+        raise ValueError(f"reward and progress differ in length: {r.shape} vs {p.shape}")
+    if len(r) < 3 or np.ptp(p) == 0 or not (np.all(np.isfinite(r)) and np.all(np.isfinite(p))):
+        return math.nan
+    if np.ptp(r) == 0:
+        return 0.0
+    from scipy.stats import spearmanr
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        value = float(spearmanr(r, p).statistic)
+    return value
+
+
+def drop_fraction(reward: ArrayLike, progress: ArrayLike) -> float:
+    """Fraction of strictly-rising-progress steps on which the reward strictly drops (NaN if none rise)."""
+    r, p = _f64(reward), _f64(progress)
+    if r.shape != p.shape:
+        raise ValueError(f"reward and progress differ in length: {r.shape} vs {p.shape}")
+    rises = np.diff(p) > 0
+    if not rises.any():
+        return math.nan
+    drops = np.diff(r) < 0
+    return float(np.sum(drops & rises) / np.sum(rises))
+
+
+def no_progress_mask(dense: ArrayLike, success: ArrayLike) -> np.ndarray:
+    """Steps of an episode without task progress: dense reward not above its first-step value, no success."""
+    d = _f64(dense)
+    s = np.asarray(success, dtype=bool).reshape(-1)
+    if d.shape != s.shape:
+        raise ValueError(f"dense and success differ in length: {d.shape} vs {s.shape}")
+    if len(d) == 0:
+        return np.zeros(0, dtype=bool)
+    return (d <= d[0]) & ~s
+
+
+def false_positive_rate(values: ArrayLike, no_progress: ArrayLike, threshold: float = 0.5) -> float:
+    """Fraction of no-progress steps whose value is above ``threshold`` (NaN when there are none)."""
+    v = _f64(values)
+    m = np.asarray(no_progress, dtype=bool).reshape(-1)
+    if v.shape != m.shape:
+        raise ValueError(f"values and mask differ in length: {v.shape} vs {m.shape}")
+    if not m.any():
+        return math.nan
+    return float(np.mean(v[m] > threshold))
+
+
+def range_normalise(values: ArrayLike, low: float, high: float) -> np.ndarray:
+    """Map [low, high] (e.g. the reward's range along oracle episodes) to [0, 1]; values outside stay outside."""
+    v = _f64(values)
+    span = high - low
+    if not math.isfinite(span) or span <= 0:
+        return np.zeros_like(v)
+    return (v - low) / span
+
+
+def switch_variation(switched: ArrayLike, fixed: ArrayLike) -> dict[str, float]:
+    """How much switching cameras moves the reward curve: mean/max |diff|, relative to range, correlation."""
+    s, f = _f64(switched), _f64(fixed)
+    if s.shape != f.shape:
+        raise ValueError(f"curves differ in length: {s.shape} vs {f.shape}")
+    if len(s) == 0:
+        return {"mean_abs_diff": math.nan, "max_abs_diff": math.nan, "relative": math.nan, "correlation": math.nan}
+    diff = np.abs(s - f)
+    span = float(np.ptp(f))
+    if np.array_equal(s, f):
+        corr = 1.0  # identical curves, constant or not
+    elif np.ptp(s) == 0 or span == 0:
+        corr = 0.0  # one curve is flat: no shared shape
+    else:
+        corr = float(np.corrcoef(s, f)[0, 1])
+    mean = float(diff.mean())
+    return {
+        "mean_abs_diff": mean,
+        "max_abs_diff": float(diff.max()),
+        "relative": mean / span if span > 0 else (0.0 if mean == 0 else math.nan),
+        "correlation": corr,
+    }
+
+
+def similarity_matrix(image_emb: ArrayLike, text_emb: ArrayLike) -> np.ndarray:
+    """cos(image_i, text_j) for unit-norm (or any) embeddings, shape (n_images, n_texts)."""
+    a = np.asarray(image_emb, dtype=np.float64)
+    b = np.asarray(text_emb, dtype=np.float64)
+    a = a / np.maximum(np.linalg.norm(a, axis=1, keepdims=True), 1e-12)
+    b = b / np.maximum(np.linalg.norm(b, axis=1, keepdims=True), 1e-12)
+    return a @ b.T
+
+
+def top1_accuracy(matrix: ArrayLike) -> dict[str, float]:
+    """Diagonal top-1 accuracy of a square similarity matrix, rows (image->text) and columns (text->image)."""
+    m = np.asarray(matrix, dtype=np.float64)
+    if m.ndim != 2 or m.shape[0] != m.shape[1] or m.shape[0] == 0:
+        raise ValueError(f"expected a non-empty square matrix, got shape {m.shape}")
+    idx = np.arange(m.shape[0])
+    return {
+        "image_to_text": float(np.mean(np.argmax(m, axis=1) == idx)),
+        "text_to_image": float(np.mean(np.argmax(m, axis=0) == idx)),
+    }
+
+
+def nanmean(values: list[float] | np.ndarray) -> float:
+    """Mean over the finite entries; NaN when there are none (without numpy's empty-slice warning)."""
+    v = _f64(values) if len(values) else np.zeros(0)
+    v = v[np.isfinite(v)]
+    return float(v.mean()) if len(v) else math.nan

@@ -1,0 +1,356 @@
+"""Training frames for the ``mini`` backbone: scripted-oracle and random-action rollouts, many views.
+
+Every frame is labelled with its task, stage and within-stage progress (fraction of the stage's
+oracle steps done), found on the rollout the way ``marvl_envs.goals.oracle_goal_frames`` finds goal
+frames. Frames are stored already resized to the tower's input size (uint8), one compressed
+``<task>.npz`` per task plus ``manifest.json``, in a cache folder (never shipped). Collection is
+seeded per task (from the task's name, not its position), so it is reproducible and resumable, and
+runs in parallel worker processes.
+
+Views: the suite's named cameras except the held-out ones, plus a fresh random free-camera pose
+around the workspace for part of the frames; poses whose viewing direction lies within
+``exclude_deg`` of a held-out camera's are rejected, so held-out views stay unseen.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import multiprocessing as mp
+import os
+import tempfile
+import time
+import warnings
+import zlib
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from marvl_envs import catalog
+from marvl_envs.registry import CameraSpec, TaskSpec
+
+DATA_VERSION = 1
+SOURCE_ORACLE, SOURCE_NOISY, SOURCE_RANDOM = 0, 1, 2
+RANDOM_POSE = -1  # camera index of a random free-camera pose
+
+# Held-out camera view directions (unit forward vectors), measured from Meta-World's model after mj_forward;
+# used only to keep random poses away from them. corner3: position (0.9, 0, 1.5), fovy 45.
+HELD_OUT_FORWARD = {"metaworld": {"corner3": (-0.427, 0.317, -0.847)}}
+
+
+@dataclass(frozen=True)
+class CollectConfig:
+    """What to collect. The defaults are the shipped backbone's recipe."""
+
+    tasks: tuple[str, ...]
+    seeds: tuple[int, ...] = tuple(range(20))
+    noisy_from: int = 14  # seeds[noisy_from:] add Gaussian action noise to the oracle (off-expert states)
+    action_noise: float = 0.3
+    frame_stride: int = 2  # render every n-th step (random phase per episode)
+    random_view_fraction: float = 0.5  # share of frames seen from a random free-camera pose
+    random_episodes: int = 2  # random-action episodes per task (labelled as no progress)
+    random_steps: int = 40
+    extra_steps: int = 6  # oracle steps kept after the last stage ended (labelled progress 1)
+    image_size: int = 64  # stored frame size (the tower's input size)
+    held_out_cameras: tuple[str, ...] = ("corner3",)
+    exclude_deg: float = 20.0
+    seed: int = 0
+    panda_frames_per_episode: int = 12  # PyBullet renders cost ~4x MuJoCo's: fewer frames per episode
+
+    def key(self) -> str:
+        blob = json.dumps({"v": DATA_VERSION, **asdict(self)}, sort_keys=True)
+        return hashlib.sha256(blob.encode()).hexdigest()[:12]
+
+
+@dataclass
+class TaskFrames:
+    frames: list[np.ndarray] = field(default_factory=list)
+    stage: list[int] = field(default_factory=list)
+    progress: list[float] = field(default_factory=list)
+    source: list[int] = field(default_factory=list)
+    camera: list[int] = field(default_factory=list)
+    seed: list[int] = field(default_factory=list)
+    step: list[int] = field(default_factory=list)
+    pose: list[np.ndarray] = field(default_factory=list)
+
+
+def task_rng(config: CollectConfig, task: str) -> np.random.Generator:
+    return np.random.default_rng([config.seed, zlib.crc32(task.encode())])
+
+
+def default_cache_dir() -> Path:
+    root = os.environ.get("MARVL_CACHE") or os.path.join(os.environ.get("XDG_CACHE_HOME") or "~/.cache", "marvl_envs")
+    return Path(os.path.expanduser(root)) / "mini-data"
+
+
+def training_tasks(include_panda: bool = True) -> list[str]:
+    """Every registered task of a Meta-World suite, then the Panda ones (if any are registered)."""
+    reg = catalog.registry()
+    backends = {name: s.backend for name, s in reg.suites.items()}
+    mw = [t for t, spec in reg.tasks.items() if backends[spec.suite] == "metaworld"]
+    panda = [t for t, spec in reg.tasks.items() if backends[spec.suite] == "panda"] if include_panda else []
+    return mw + panda
+
+
+# --- cameras ---------------------------------------------------------------------------------------------------
+def _angle_deg(a: np.ndarray, b: np.ndarray) -> float:
+    c = float(np.dot(a, b) / (np.linalg.norm(a) * np.linalg.norm(b)))
+    return math.degrees(math.acos(max(-1.0, min(1.0, c))))
+
+
+def random_mujoco_pose(rng: np.random.Generator, suite: str, held_out: Sequence[str], exclude_deg: float) -> CameraSpec:
+    """A free camera around Meta-World's table, away from the held-out views."""
+    banned = [np.asarray(HELD_OUT_FORWARD.get(suite, {})[c]) for c in held_out if c in HELD_OUT_FORWARD.get(suite, {})]
+    while True:
+        # azimuth of the viewing direction: everything but a 60-degree cone looking back at the robot's base
+        az = math.radians(rng.uniform(-60.0, 240.0))
+        el = math.radians(rng.uniform(-80.0, -10.0))
+        forward = np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])
+        if all(_angle_deg(forward, b) > exclude_deg for b in banned):
+            break
+    lookat = np.array([rng.uniform(-0.25, 0.25), rng.uniform(0.45, 0.85), rng.uniform(0.0, 0.2)])
+    distance = rng.uniform(0.8, 1.8)
+    position = lookat - distance * forward
+    return CameraSpec(
+        suite=suite, name="random-pose", kind="pose", position=tuple(float(v) for v in position),
+        lookat=tuple(float(v) for v in lookat), fovy=float(rng.uniform(40.0, 65.0)),
+    )  # fmt: skip
+
+
+def random_orbit_pose(rng: np.random.Generator, suite: str) -> CameraSpec:
+    """A PyBullet orbit camera around panda-gym's table."""
+    return CameraSpec(
+        suite=suite, name="random-pose", kind="orbit",
+        target=(float(rng.uniform(-0.15, 0.15)), float(rng.uniform(-0.15, 0.15)), 0.0),
+        distance=float(rng.uniform(0.8, 1.4)), yaw=float(rng.uniform(-30.0, 210.0)),
+        pitch=float(rng.uniform(-80.0, -15.0)),
+    )  # fmt: skip
+
+
+def _pose_vector(cam: CameraSpec) -> np.ndarray:
+    if cam.kind == "pose":
+        return np.array([*cam.position, *cam.lookat, cam.fovy or 0.0], np.float32)  # type: ignore[misc]
+    if cam.kind == "orbit":
+        return np.array([*cam.target, cam.distance, cam.yaw, cam.pitch, 0.0], np.float32)  # type: ignore[misc]
+    return np.full(7, np.nan, np.float32)
+
+
+# --- labelling --------------------------------------------------------------------------------------------------
+def stage_progress(t: int, boundaries: Sequence[int], n_stages: int) -> tuple[int, float] | None:
+    """(stage, progress) of the frame after ``t`` steps, given each reached stage's end step; None if unknown.
+
+    Stage k spans steps (b_{k-1}, b_k] (b_{-1} = 0); its goal frame (step b_k) has progress 1.
+    Frames past the last stage stay at progress 1; frames in a stage the oracle never ended are unknown.
+    """
+    prev = 0
+    for k, b in enumerate(boundaries):
+        if t <= b:
+            return k, (1.0 if b == prev else (t - prev) / (b - prev))
+        prev = b
+    if len(boundaries) == n_stages:
+        return n_stages - 1, 1.0
+    return None
+
+
+# --- one task ----------------------------------------------------------------------------------------------------
+def _pick_camera(
+    rng: np.random.Generator, config: CollectConfig, suite: str, backend: str, named: list[CameraSpec]
+) -> tuple[CameraSpec, int]:
+    if not named or rng.random() < config.random_view_fraction:
+        if backend == "metaworld":
+            return random_mujoco_pose(rng, suite, config.held_out_cameras, config.exclude_deg), RANDOM_POSE
+        return random_orbit_pose(rng, suite), RANDOM_POSE
+    i = int(rng.integers(len(named)))
+    return named[i], i
+
+
+def _record(
+    out: TaskFrames, adapter: Any, rng: np.random.Generator, config: CollectConfig, named: list[CameraSpec],
+    backend: str, seed: int, step: int, source: int,
+) -> int:  # fmt: skip
+    cam, index = _pick_camera(rng, config, adapter.task.suite, backend, named)
+    out.frames.append(adapter.render(cam))
+    out.camera.append(index)
+    out.pose.append(_pose_vector(cam))
+    out.seed.append(seed)
+    out.step.append(step)
+    out.source.append(source)
+    return len(out.frames) - 1
+
+
+def collect_task(task_name: str, config: CollectConfig) -> dict[str, Any]:
+    """Roll out one task (oracle + noisy oracle + random actions) and return its labelled frames."""
+    from marvl_envs.env import make_adapter
+    from marvl_envs.mini.model import resize_to_uint8
+
+    reg = catalog.registry()
+    task: TaskSpec = reg.tasks[task_name]
+    suite = reg.suites[task.suite]
+    named_names = [c for c in reg.task_cameras(task_name) if c not in config.held_out_cameras]
+    named = [reg.camera(task_name, c) for c in named_names]
+    rng = task_rng(config, task_name)
+    adapter = make_adapter(task, reg.camera(task_name, None), suite.image_size, suite.render_quality, "flat")
+    n_stages = len(task.stages)
+    out = TaskFrames()
+    stats = {"episodes": 0, "failed_episodes": 0, "dropped_frames": 0}
+    is_panda = suite.backend == "panda"
+    t0 = time.perf_counter()
+    try:
+        for si, seed in enumerate(config.seeds):
+            noise = config.action_noise if si >= config.noisy_from else 0.0
+            adapter.reset(int(seed))
+            oracle = adapter.make_oracle()
+            limit = adapter.max_episode_steps
+            stride = config.frame_stride
+            if is_panda:  # short episodes and slow renders: a fixed number of frames per episode
+                stride = max(1, limit // max(1, config.panda_frames_per_episode))
+            phase = int(rng.integers(stride))
+            pending: list[tuple[int, int]] = []  # (frame index, step)
+            if phase == 0:
+                pending.append((_record(out, adapter, rng, config, named, suite.backend, seed, 0, int(noise > 0)), 0))
+            boundaries: list[int] = []
+            extra = 0
+            for step in range(1, limit + 1):
+                action = oracle()
+                if noise > 0:
+                    action = np.clip(action + rng.normal(0.0, noise, size=action.shape), -1.0, 1.0).astype(np.float32)
+                adapter.step(action)
+                signals = adapter.signals()
+                while len(boundaries) < n_stages and task.stages[len(boundaries)].until.holds(signals):
+                    boundaries.append(step)
+                # the goal frame of each stage is always kept: it anchors progress 1
+                if step % stride == phase or (boundaries and boundaries[-1] == step):
+                    idx = _record(out, adapter, rng, config, named, suite.backend, seed, step, int(noise > 0))
+                    pending.append((idx, step))
+                if len(boundaries) == n_stages:
+                    extra += 1
+                    if extra > config.extra_steps:
+                        break
+            stats["episodes"] += 1
+            if len(boundaries) < n_stages:
+                stats["failed_episodes"] += 1
+            keep: list[int] = []
+            for idx, step in pending:
+                label = stage_progress(step, boundaries, n_stages)
+                if label is None:
+                    stats["dropped_frames"] += 1
+                    continue
+                keep.append(idx)
+                out.stage.append(label[0])
+                out.progress.append(label[1])
+            _keep_only(out, keep, first=len(out.frames) - len(pending))
+        for e in range(config.random_episodes):
+            seed = int(config.seeds[e % len(config.seeds)])
+            adapter.reset(seed)
+            n_frames = max(1, config.random_steps // (config.frame_stride * (3 if is_panda else 1)))
+            record_at = set(np.linspace(0, config.random_steps, n_frames, dtype=int).tolist())
+            for step in range(config.random_steps + 1):
+                if step > 0:
+                    adapter.step(rng.uniform(-1.0, 1.0, size=adapter.action_space.shape).astype(np.float32))
+                if step in record_at:
+                    _record(out, adapter, rng, config, named, suite.backend, seed, step, SOURCE_RANDOM)
+                    out.stage.append(0)
+                    out.progress.append(0.0)
+    finally:
+        adapter.close()
+    frames = np.stack(out.frames) if out.frames else np.zeros((0, *suite.image_size, 3), np.uint8)
+    chunks = [resize_to_uint8(frames[i : i + 256], config.image_size) for i in range(0, len(frames), 256)]
+    small = np.concatenate(chunks) if chunks else np.zeros((0, config.image_size, config.image_size, 3), np.uint8)
+    stats["seconds"] = round(time.perf_counter() - t0, 1)
+    return {
+        "task": task_name,
+        "cameras": named_names,
+        "arrays": {
+            "frames": small,
+            "stage": np.asarray(out.stage, np.int8),
+            "progress": np.asarray(out.progress, np.float32),
+            "source": np.asarray(out.source, np.int8),
+            "camera": np.asarray(out.camera, np.int8),
+            "seed": np.asarray(out.seed, np.int32),
+            "step": np.asarray(out.step, np.int16),
+            "pose": np.stack(out.pose).astype(np.float32) if out.pose else np.zeros((0, 7), np.float32),
+        },
+        "stats": stats,
+    }
+
+
+def _keep_only(out: TaskFrames, keep: list[int], first: int) -> None:
+    """Drop this episode's frames (indices >= first) that are not in ``keep`` (labels are already aligned)."""
+    drop = set(range(first, len(out.frames))) - set(keep)
+    if not drop:
+        return
+    for name in ("frames", "camera", "pose", "seed", "step", "source"):
+        values = getattr(out, name)
+        setattr(out, name, [v for i, v in enumerate(values) if i not in drop])
+
+
+# --- the dataset ------------------------------------------------------------------------------------------------
+def _atomic_savez(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".npz")
+    os.close(fd)
+    try:
+        np.savez_compressed(tmp, **arrays)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _worker(args: tuple[str, CollectConfig, str]) -> dict[str, Any]:
+    task, config, folder = args
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    warnings.filterwarnings("ignore", message="Constant", module="metaworld")  # its experts' gains warn every step
+    import torch
+
+    torch.set_num_threads(1)  # one core per worker; the pool provides the parallelism
+    result = collect_task(task, config)
+    _atomic_savez(Path(folder) / f"{task}.npz", result["arrays"])
+    return {"task": task, "cameras": result["cameras"], "n": len(result["arrays"]["frames"]), **result["stats"]}
+
+
+def collect(config: CollectConfig, cache_dir: Path | None = None, workers: int | None = None) -> Path:
+    """Collect (or reuse) the dataset for ``config``; returns its folder. Tasks already on disk are skipped."""
+    from tqdm.auto import tqdm
+
+    folder = Path(cache_dir or default_cache_dir()) / config.key()
+    folder.mkdir(parents=True, exist_ok=True)
+    manifest_path = folder / "manifest.json"
+    manifest = json.loads(manifest_path.read_text()) if manifest_path.exists() else {"tasks": {}}
+    todo = [t for t in config.tasks if t not in manifest["tasks"] or not (folder / f"{t}.npz").exists()]
+    workers = max(1, min(workers or os.cpu_count() or 1, len(todo) or 1))
+    if todo:
+        jobs = [(t, config, str(folder)) for t in todo]
+        bar = tqdm(total=len(todo), desc="mini data", unit="task")
+        ctx = mp.get_context("spawn")  # fresh processes: no inherited GL context or torch thread pool
+        with ctx.Pool(workers, maxtasksperchild=8) as pool:
+            for info in pool.imap_unordered(_worker, jobs):
+                manifest["tasks"][info["task"]] = info
+                bar.set_postfix_str(f"{info['task']} ({info['n']} frames, {info['seconds']} s)")
+                bar.update()
+                _write_manifest(manifest_path, config, manifest)
+        bar.close()
+    _write_manifest(manifest_path, config, manifest)
+    return folder
+
+
+def _write_manifest(path: Path, config: CollectConfig, manifest: dict[str, Any]) -> None:
+    manifest = {**manifest, "version": DATA_VERSION, "config": asdict(config)}
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".manifest.", suffix=".json")
+    with os.fdopen(fd, "w") as f:
+        json.dump(manifest, f, indent=1, sort_keys=True)
+    os.replace(tmp, path)
+
+
+def load_dataset(folder: Path, tasks: Sequence[str]) -> dict[str, np.ndarray]:
+    """Concatenate the per-task arrays of ``tasks`` (in that order), adding a ``task`` index column."""
+    parts: dict[str, list[np.ndarray]] = {}
+    for i, task in enumerate(tasks):
+        with np.load(Path(folder) / f"{task}.npz") as z:
+            for name in z.files:
+                parts.setdefault(name, []).append(z[name])
+            parts.setdefault("task", []).append(np.full(len(z["stage"]), i, np.int16))
+    return {name: np.concatenate(values) for name, values in parts.items()}

@@ -1,0 +1,93 @@
+"""Shared helpers for the env, rendering and registry-file tests (keep this small)."""
+
+from __future__ import annotations
+
+import itertools
+import os
+import subprocess
+import sys
+import textwrap
+from collections.abc import Callable
+from pathlib import Path
+
+import gymnasium as gym
+import pytest
+
+import marvl_envs  # imported first: it sets MUJOCO_GL before any test module imports mujoco
+from marvl_envs import catalog
+
+REPO = Path(__file__).resolve().parents[1]
+_names = itertools.count()
+
+
+def suite_of(env_id: str) -> str:
+    task, _ = catalog.id_target(env_id)
+    return catalog.registry().tasks[task].suite
+
+
+def backend_of(env_id: str) -> str:
+    return catalog.registry().suites[suite_of(env_id)].backend
+
+
+def is_default_camera(env_id: str) -> bool:
+    return catalog.id_target(env_id)[1] is None
+
+
+def ids_by_suite(default_camera_only: bool = False) -> dict[str, list[str]]:
+    """The registered MARVL ids grouped by suite, in ``marvl_envs.ENV_IDS`` order."""
+    groups: dict[str, list[str]] = {}
+    for env_id in marvl_envs.ENV_IDS:
+        if default_camera_only and not is_default_camera(env_id):
+            continue
+        groups.setdefault(suite_of(env_id), []).append(env_id)
+    return groups
+
+
+def one_id_per_suite() -> list[str]:
+    """The first default-camera id of every suite that has tasks."""
+    return [ids[0] for ids in ids_by_suite(default_camera_only=True).values()]
+
+
+def marvl_gym_ids() -> set[str]:
+    return {env_id for env_id in gym.registry if env_id.startswith("MARVL-")}
+
+
+def unique_name(prefix: str = "t") -> str:
+    """A task/camera name no other test (or xdist worker) uses: the registry is process-global."""
+    return f"{prefix}-{os.getpid()}-{next(_names)}"
+
+
+def run_fresh_python(code: str, timeout: float = 180) -> subprocess.CompletedProcess[str]:
+    """Run ``code`` in a new interpreter (nothing imported yet) with the repository importable."""
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]))
+    return subprocess.run(
+        [sys.executable, "-c", code], cwd=REPO, env=env, capture_output=True, text=True, timeout=timeout, check=False
+    )
+
+
+@pytest.fixture
+def write_registry(tmp_path: Path) -> Callable[..., Path]:
+    """``write_registry(text, name="x.toml")`` writes a (dedented) registry file under tmp_path."""
+
+    def write(text: str, name: str = "x.toml") -> Path:
+        path = tmp_path / name
+        path.write_text(textwrap.dedent(text), encoding="utf-8")
+        return path
+
+    return write
+
+
+@pytest.fixture
+def make_env() -> Callable[..., gym.Env]:
+    """``make_env(id, **kwargs)``: ``gym.make`` with ``reward="sparse"`` by default; closed at teardown."""
+    envs: list[gym.Env] = []
+
+    def make(env_id: str, **kwargs: object) -> gym.Env:
+        kwargs.setdefault("reward", "sparse")
+        env = gym.make(env_id, **kwargs)
+        envs.append(env)
+        return env
+
+    yield make
+    for env in envs:
+        env.close()
