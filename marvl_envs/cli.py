@@ -88,6 +88,33 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+PAPER_TASKS = (
+    "button-press-topdown", "door-open", "drawer-open", "push", "window-open", "window-close", "drawer-close", "reach",
+)  # fmt: skip
+
+
+def cmd_eval_reward(args: argparse.Namespace) -> int:
+    from marvl_envs.evaluation import evaluate_reward
+    from marvl_envs.evaluation.report import summary_table
+
+    tasks = list(PAPER_TASKS) if args.tasks == ["paper"] else args.tasks
+    result = evaluate_reward(
+        args.backbone, tasks, args.cameras, args.seeds, args.out, calibration_steps=args.calibration_steps,
+        held_out_cameras=args.held_out_cameras,
+    )  # fmt: skip
+    print(summary_table(result))
+    print(f"wrote {args.out / 'eval.json'} and figures under {args.out}")
+    return 0
+
+
+def cmd_train_backbone(args: argparse.Namespace) -> int:
+    from marvl_envs.mini.train import train_backbone
+
+    path = train_backbone(args.out, quick=args.quick, seed=args.seed, seconds_budget=args.seconds)
+    print(f"wrote {path}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="marvl", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -138,6 +165,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--backbone", help="encoder spec (default $MARVL_BACKBONE or the paper's CLIP)")
     p.add_argument("--out", type=Path, default=Path("marvl-evaluate"))
     p.set_defaults(func=cmd_evaluate)
+
+    p = sub.add_parser("eval-reward", help="reward fidelity of every reward mode for a backbone (JSON + figures)")
+    p.add_argument("--backbone", default="mini")
+    p.add_argument("--tasks", nargs="+", default=["paper"], help="task names, or 'paper' for the paper's 8")
+    p.add_argument("--cameras", nargs="+", help="cameras (default: each task's default camera)")
+    p.add_argument("--held-out-cameras", nargs="+", help="cameras reported separately (e.g. the backbone's held-out)")
+    p.add_argument("--seeds", nargs="+", type=int, default=[100, 101, 102], help="oracle seeds (held out)")
+    p.add_argument("--calibration-steps", type=int, default=500)
+    p.add_argument("--out", type=Path, default=Path("marvl-eval"))
+    p.set_defaults(func=cmd_eval_reward)
+
+    p = sub.add_parser("train-backbone", help="reproduce the shipped `mini` weights (data generation + training)")
+    p.add_argument("--out", type=Path, default=Path("marvl-mini"), help="output folder for the weights")
+    p.add_argument("--quick", action="store_true", help="a small run (minutes) for tests")
+    p.add_argument("--seconds", type=float, help="training time budget in seconds")
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=cmd_train_backbone)
     return parser
 
 
