@@ -34,13 +34,15 @@ def calibrate(
     out: Path | None = None,
     seed: int = 0,
     reward: str = "marvl",
+    **options: Any,
 ) -> Path:
+    """Run ``steps`` random-action steps of ``env_id`` (made with ``options``) and save the CTS thresholds."""
     import gymnasium as gym
 
     from marvl_envs.reward.calibration import save_calibration
 
     kwargs: dict[str, Any] = {"calibration_steps": steps} if steps else {}
-    env = gym.make(env_id, backbone=backbone, reward=reward, **kwargs)
+    env = gym.make(env_id, backbone=backbone, reward=reward, **kwargs, **options)
     base: Any = env.unwrapped
     model = getattr(base, "reward_model", None)
     if model is None or not model.mode.gated:

@@ -61,10 +61,33 @@ def cmd_render(args: argparse.Namespace) -> int:
     return 0
 
 
+def _parse_options(pairs: Sequence[str] | None) -> dict[str, object]:
+    """``KEY=VALUE`` gym.make options; values parsed as int, float, true/false, else kept as strings."""
+    options: dict[str, object] = {}
+    for pair in pairs or ():
+        key, sep, raw = pair.partition("=")
+        if not sep or not key:
+            raise MarvlError(f"--option {pair!r}: expected KEY=VALUE, e.g. --option alpha=0.5")
+        value: object = raw
+        for cast in (int, float):
+            try:
+                value = cast(raw)
+                break
+            except ValueError:
+                pass
+        options[key] = {"true": True, "false": False}.get(raw.lower(), value) if isinstance(value, str) else value
+    return options
+
+
 def cmd_calibrate(args: argparse.Namespace) -> int:
     from marvl_envs.calibrate import calibrate
 
-    path = calibrate(args.env_id, steps=args.steps, backbone=args.backbone, out=args.out, seed=args.seed)
+    if args.env_id not in catalog.env_ids():
+        raise unknown_choice("env id", args.env_id, catalog.env_ids(), "see `marvl list --ids`")
+    path = calibrate(
+        args.env_id, steps=args.steps, backbone=args.backbone, out=args.out, seed=args.seed, reward=args.reward,
+        **_parse_options(args.option),
+    )  # fmt: skip
     print(f"wrote {path}")
     return 0
 
@@ -146,6 +169,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--out", type=Path, help="output JSON (default: the user cache, where envs look with calibration='auto')"
     )
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--reward", default="marvl", help="gated reward mode to calibrate (default marvl)")
+    p.add_argument(
+        "--option", action="append", metavar="KEY=VALUE",
+        help="further gym.make options the threshold depends on (alpha, quantile, render_quality, goal_mode, ...)",
+    )  # fmt: skip
     p.set_defaults(func=cmd_calibrate)
 
     p = sub.add_parser("demo", help="roll out an env's oracle and write what its cameras see and the reward")
@@ -187,9 +215,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    import gymnasium as gym
+
     try:
         return int(args.func(args) or 0)
-    except MarvlError as exc:
+    except (MarvlError, gym.error.Error) as exc:
         print(f"marvl {args.command}: error: {exc}", file=sys.stderr)
         return 2
 

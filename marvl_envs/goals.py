@@ -94,9 +94,22 @@ def atomic_write(path: Path, data: bytes) -> None:
         raise
 
 
+def goals_root_for(task: TaskSpec) -> Path:
+    """Where a task's goal sets live: ``goals/`` beside a user's registry file if it has one, else the package's."""
+    if task.source:
+        here = Path(task.source).parent
+        if (here / "goals" / task.name).is_dir() and here.resolve() != catalog.data_dir("registry").resolve():
+            return here / "goals"
+    return goals_dir()
+
+
 def load_fixed_goals(task: TaskSpec, camera: CameraSpec, root: Path | None = None) -> GoalFrames:
-    """The shipped (or user-supplied) goal images of a task seen from a camera, hash-checked."""
-    folder = (root or goals_dir()) / task.name / camera.name
+    """The shipped (or user-supplied) goal images of a task seen from a camera, hash-checked.
+
+    ``root`` defaults to :func:`goals_root_for`: a user's registry file may keep its goal sets beside
+    it, written with ``marvl goals <task> --out <that folder>/goals``.
+    """
+    folder = (root or goals_root_for(task)) / task.name / camera.name
     what = f"task {task.name!r}, camera {camera.name!r}"
     fix = f"regenerate with `marvl goals {task.name} --camera {camera.name}`"
     user = [s.goal for s in task.stages]
@@ -109,11 +122,17 @@ def load_fixed_goals(task: TaskSpec, camera: CameraSpec, root: Path | None = Non
             raise GoalError(f"{what}: no goal images at {folder} (missing {MANIFEST}); {fix}") from None
         except json.JSONDecodeError as exc:
             raise GoalError(f"{what}: {manifest_path} is not valid JSON ({exc}); {fix}") from None
-        texts = [s["text"] for s in manifest.get("stages", [])]
-        if texts != [s.text for s in task.stages]:
+        made_for = [(s.get("text"), s.get("until")) for s in manifest.get("stages", [])]
+        declared = [(s.text, s.until.text) for s in task.stages]
+        if made_for != declared:
             raise GoalError(
-                f"{what}: {manifest_path} was made for stages {texts}, the registry declares "
-                f"{[s.text for s in task.stages]}; {fix}"
+                f"{what}: {manifest_path} was made for stages (text, until) {made_for}, the registry "
+                f"declares {declared}; {fix}"
+            )
+        if manifest.get("camera_pose") != camera.pose_dict():
+            raise GoalError(
+                f"{what}: {manifest_path} was made for camera pose {manifest.get('camera_pose')}, the "
+                f"registry declares {camera.pose_dict()}; {fix}"
             )
 
     def shipped(entry: dict[str, Any], label: str) -> np.ndarray:

@@ -110,7 +110,8 @@ def similarity_heatmap(sep: dict[str, Any], camera: str, backbone: str, path: Pa
     ax.set_ylabel("final goal image")
     for i in range(n):
         for j in range(n):
-            ax.text(j, i, f"{m[i, j]:.2f}", ha="center", va="center", fontsize=6, color="w")
+            bright = m[i, j] > (m.min() + m.max()) / 2  # viridis is light at the top: dark text there
+            ax.text(j, i, f"{m[i, j]:.2f}", ha="center", va="center", fontsize=6, color="k" if bright else "w")
     fig.colorbar(im, ax=ax, fraction=0.046)
     top1 = sep["top1"]["image_to_text"]
     ax.set_title(f"{backbone} / {camera}: image->text top-1 {top1:.2f}", fontsize=9)

@@ -83,6 +83,9 @@ def summary_table(result: dict[str, Any], metric: str = "spearman_time") -> str:
     Default cells: Spearman of r_vlm with time progress on the held-out seeds (mean over seeds and the
     cameras the backbone saw in training). Works on the dict ``evaluate_reward`` returns or a loaded eval.json.
     """
+    keys = [key for _, key in SUMMARY_METRICS]
+    if metric not in keys:
+        raise ValueError(f"unknown metric {metric!r}; expected one of {', '.join(keys)}")
     summary = result["summary"]
     modes = [*result["modes"], "dense"]
     held = result.get("held_out_cameras") or []

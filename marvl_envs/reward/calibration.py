@@ -28,12 +28,14 @@ from typing import Any
 
 import numpy as np
 
+from marvl_envs.errors import MarvlError
+
 FORMAT, VERSION = "marvl-calibration", 1
 ParamValue = bool | int | float | str
 PathArg = str | os.PathLike
 
 
-class CalibrationError(ValueError):
+class CalibrationError(MarvlError):
     """Base class: a calibration file cannot be used."""
 
 

@@ -102,18 +102,21 @@ class RewardPipeline:
         scores = self.scores(frame) if self.mode.gated else None
         score = float(scores[stage_before]) if scores is not None else self._score(frame, stage_before)
         calibrating = False
+        theta = None
         if self.mode.gated:
-            calibrating = not self.calibrator.ready
+            # theta as it was before this step: the step that completes the window is still a window step
+            theta = self.theta
+            calibrating = theta is None
             if calibrating and scores is not None:
                 self.calibrator.add(scores)
-            theta = self.theta
             r_stage = 0.0 if theta is None else float(cts_gate(score, float(theta[stage_before]), self.params.kappa))
         else:
-            theta, r_stage = None, score
+            r_stage = score
         goal_similarity = float(cosine(frame, self.emb.goals[stage_before]))
         if self.mode.multi_stage:
             self.tracker.update(goal_similarity)
-            r_vlm = staged_reward(stage_before, self.emb.n_stages, r_stage)
+            # no reward at all while calibrating, not even a finished stage's offset
+            r_vlm = 0.0 if calibrating else staged_reward(stage_before, self.emb.n_stages, r_stage)
         else:
             r_vlm = r_stage
         return r_vlm, {

@@ -52,7 +52,8 @@ class VlmReward:
         self.episode_goals_reached = self.n_stages
         goal_emb = self._encode_goals(goals) if goals is not None else np.zeros_like(self.text_emb)
         if calibration is not None:
-            theta = load_calibration(calibration, self.calibration_key(), n_stages=self.n_stages, env_id=None)
+            env_id = f"MARVL-{task.name}-{env.camera_spec.name}-v0"
+            theta = load_calibration(calibration, self.calibration_key(), n_stages=self.n_stages, env_id=env_id)
             calibrator = OnlineCalibrator.from_theta(theta, n_steps=params.calibration_steps, quantile=params.quantile)
         else:
             calibrator = OnlineCalibrator(params.calibration_steps, params.quantile, self.n_stages)

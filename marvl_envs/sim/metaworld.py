@@ -14,8 +14,11 @@ Facts about metaworld 3.1.1 this adapter exists to handle:
 from __future__ import annotations
 
 import atexit
+import contextlib
+import importlib.util
 import math
 import os
+import sys
 import weakref
 from collections.abc import Callable
 from typing import Any
@@ -58,6 +61,19 @@ def _install_exit_hook() -> None:
     if not _exit_hook_installed:
         atexit.register(_close_renderers)
         _exit_hook_installed = True
+
+
+def _preload_triton() -> None:
+    """Load triton's native library before the first GL context, if triton is installed.
+
+    Mesa's software EGL (llvmpipe) and triton's libtriton each carry LLVM; loading libtriton after an
+    EGL context exists segfaults the process. torch loads triton lazily (open_clip -> torchvision ->
+    torch._dynamo), i.e. when a VLM env is made after a frame was rendered, so load it first (0.2 s).
+    """
+    if "triton" in sys.modules or importlib.util.find_spec("triton") is None:
+        return
+    with contextlib.suppress(Exception):  # a broken triton install is torch's problem, not rendering's
+        importlib.import_module("triton._C.libtriton")
 
 
 def metaworld_task_names() -> list[str]:
@@ -165,6 +181,7 @@ class MetaWorldAdapter(SimAdapter):
     def render(self, camera: CameraSpec | None = None) -> np.ndarray:
         camera = camera or self.camera
         if self._renderer is None:
+            _preload_triton()
             self._renderer = self._make_renderer()
             _install_exit_hook()
         model = self.env.model

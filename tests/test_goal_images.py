@@ -1,0 +1,282 @@
+"""Shipped stage goal images: complete for every task x camera, hash-checked, reproducible from the oracles,
+and broken inputs (tampered, missing, stale, user-supplied paths) refused with an error that says what to do."""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import json
+import os
+import shutil
+import textwrap
+import uuid
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from PIL import Image
+
+import marvl_envs
+from marvl_envs import catalog
+from marvl_envs.cli import main
+from marvl_envs.goal_generation import generate
+from marvl_envs.goals import MANIFEST, GoalError, goals_dir, image_sha256, load_fixed_goals, png_bytes
+
+REG = catalog.registry()
+TASKS = list(REG.tasks)
+PANDA_TASKS = [t for t, spec in REG.tasks.items() if REG.suites[spec.suite].backend == "panda"]
+PAPER_TASKS = ["drawer-open", "push", "reach", *PANDA_TASKS[:1]]
+TINY = "tiny-random"
+MIN_DIFF = 0.5  # mean |pixel difference| between a stage goal and the frame before it (0..255 scale)
+_counter = itertools.count()
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _torch_first():
+    """See tests/test_reward_modes.py: open_clip before any EGL context (a triton/Mesa LLVM clash segfaults
+    otherwise), and one torch thread (tiny-random is ~60x slower oversubscribed on a busy CPU)."""
+    import open_clip  # noqa: F401
+    import torch
+
+    old = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(old)
+
+
+def unique_task_name() -> str:
+    return f"gi-{os.getpid()}-{next(_counter)}-{uuid.uuid4().hex[:6]}"
+
+
+def shipped_manifest(task: str, camera: str, root: Path | None = None) -> dict:
+    return json.loads(((root or goals_dir()) / task / camera / MANIFEST).read_text())
+
+
+def copy_goal_set(tmp_path: Path, task: str = "drawer-open", camera: str = "corner2") -> Path:
+    dest = tmp_path / task / camera
+    shutil.copytree(goals_dir() / task / camera, dest)
+    return dest
+
+
+# --- completeness --------------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_every_task_and_camera_has_a_valid_goal_set(task):
+    spec = REG.tasks[task]
+    shape = (*REG.suites[spec.suite].image_size, 3)
+    cameras = REG.task_cameras(task)
+    assert cameras
+    for cam in cameras:
+        camera = REG.camera(task, cam)
+        where = f"{task}/{cam}"
+        assert (goals_dir() / task / cam / MANIFEST).is_file(), f"{where}: no shipped goal set"
+        goals = load_fixed_goals(spec, camera)  # raises on a missing, unreadable or tampered image
+        assert len(goals.stages) == len(spec.stages) == goals.reached, where
+        manifest = shipped_manifest(task, cam)
+        assert (manifest["task"], manifest["camera"]) == (task, cam), where
+        assert manifest["camera_pose"] == camera.pose_dict(), f"{where}: made for another camera pose"
+        assert [s["until"] for s in manifest["stages"]] == [s.until.text for s in spec.stages], where
+        assert manifest["image_shape"] == list(shape), where
+        steps = [s["step"] for s in manifest["stages"]]
+        assert list(goals.steps) == steps and steps == sorted(steps) and steps[0] >= 1, where
+        previous = goals.start
+        for i, image in enumerate([goals.start, *goals.stages]):
+            assert image.dtype == np.uint8 and image.shape == shape, f"{where}: image {i} is {image.shape}"
+            if i:
+                diff = np.abs(image.astype(np.int16) - previous.astype(np.int16)).mean()
+                assert diff > MIN_DIFF, f"{where}: stage {i - 1} goal is the previous frame (diff {diff:.2f})"
+                previous = image
+
+
+def test_goal_folders_match_the_registry():
+    """No stray goal sets: every folder is a declared (task, camera) (catches renamed tasks/cameras)."""
+    declared = {(t, c) for t in TASKS for c in REG.task_cameras(t)}
+    shipped = {(p.parent.parent.name, p.parent.name) for p in goals_dir().glob(f"*/*/{MANIFEST}")}
+    assert shipped == declared
+
+
+# --- reproducibility ---------------------------------------------------------------------------------------------
+
+
+def assert_same_goal_set(task: str, camera: str, root: Path) -> None:
+    new, old = shipped_manifest(task, camera, root), shipped_manifest(task, camera)
+    where = f"{task}/{camera}"
+    assert (new["seed"], new["camera_pose"]) == (old["seed"], old["camera_pose"]), where
+    assert new["start"]["sha256"] == old["start"]["sha256"], f"{where}: start frame differs"
+    assert [(s["step"], s["sha256"]) for s in new["stages"]] == [(s["step"], s["sha256"]) for s in old["stages"]], where
+    goals = load_fixed_goals(REG.tasks[task], REG.camera(task, camera), root=root)  # the PNGs match their hashes
+    assert [image_sha256(g) for g in goals.stages] == [s["sha256"] for s in old["stages"]]
+
+
+def test_cli_goals_regenerates_one_set_identically(tmp_path, capsys):
+    assert main(["goals", "reach", "--camera", "corner2", "--out", str(tmp_path)]) == 0
+    assert "wrote 1 goal sets" in capsys.readouterr().out
+    assert [p.name for p in tmp_path.iterdir()] == ["reach"]
+    assert [p.name for p in (tmp_path / "reach").iterdir()] == ["corner2"]
+    assert_same_goal_set("reach", "corner2", tmp_path)
+
+
+@pytest.mark.expensive
+@pytest.mark.parametrize("task", PAPER_TASKS)
+def test_generate_reproduces_the_shipped_images(task, tmp_path):
+    folders = generate([task], root=tmp_path)
+    assert sorted(f.name for f in folders) == sorted(REG.task_cameras(task))
+    for cam in REG.task_cameras(task):
+        assert_same_goal_set(task, cam, tmp_path)
+
+
+# --- broken inputs -----------------------------------------------------------------------------------------------
+
+
+def drawer():
+    return REG.tasks["drawer-open"], REG.camera("drawer-open", "corner2")
+
+
+def test_tampered_image_is_refused(tmp_path):
+    folder = copy_goal_set(tmp_path)
+    original = np.asarray(Image.open(folder / "stage-0.png").convert("RGB"))
+    noise = np.random.default_rng(0).integers(0, 256, original.shape, dtype=np.uint8)
+    (folder / "stage-0.png").write_bytes(png_bytes(noise))
+    task, camera = drawer()
+    with pytest.raises(GoalError) as exc:
+        load_fixed_goals(task, camera, root=tmp_path)
+    message = str(exc.value)
+    assert str(folder / "stage-0.png") in message and "manifest hash" in message
+    assert "stage 0" in message and "marvl goals drawer-open --camera corner2" in message
+    # one flipped pixel is enough
+    one = original.copy()
+    one[0, 0, 0] ^= 1
+    (folder / "stage-0.png").write_bytes(png_bytes(one))
+    with pytest.raises(GoalError, match="manifest hash"):
+        load_fixed_goals(task, camera, root=tmp_path)
+    # the start frame is checked too, and an identical image re-encoded is still accepted
+    (folder / "stage-0.png").write_bytes(png_bytes(original))
+    (folder / "start.png").write_bytes(png_bytes(noise))
+    with pytest.raises(GoalError, match=r"start frame.*manifest hash"):
+        load_fixed_goals(task, camera, root=tmp_path)
+
+
+def test_unreadable_and_missing_images_are_refused(tmp_path):
+    folder = copy_goal_set(tmp_path)
+    task, camera = drawer()
+    (folder / "stage-1.png").write_bytes(b"not a png")
+    with pytest.raises(GoalError, match="cannot be read as an image") as exc:
+        load_fixed_goals(task, camera, root=tmp_path)
+    assert str(folder / "stage-1.png") in str(exc.value)
+    (folder / "stage-1.png").unlink()
+    with pytest.raises(GoalError, match="does not exist") as exc:
+        load_fixed_goals(task, camera, root=tmp_path)
+    assert str(folder / "stage-1.png") in str(exc.value)
+
+
+def test_missing_or_broken_manifest_names_the_command(tmp_path):
+    folder = copy_goal_set(tmp_path)
+    task, camera = drawer()
+    (folder / MANIFEST).write_text("{not json")
+    with pytest.raises(GoalError, match="not valid JSON") as exc:
+        load_fixed_goals(task, camera, root=tmp_path)
+    assert "marvl goals drawer-open --camera corner2" in str(exc.value)
+    (folder / MANIFEST).unlink()
+    with pytest.raises(GoalError) as exc:
+        load_fixed_goals(task, camera, root=tmp_path)
+    message = str(exc.value)
+    assert "missing manifest.json" in message and str(folder) in message
+    assert "marvl goals drawer-open --camera corner2" in message
+
+
+def test_manifest_for_other_stage_texts_is_refused():
+    task, camera = drawer()
+    renamed = dataclasses.replace(
+        task, stages=(dataclasses.replace(task.stages[0], text="reach for the handle"), *task.stages[1:])
+    )
+    with pytest.raises(GoalError) as exc:
+        load_fixed_goals(renamed, camera)
+    message = str(exc.value)
+    assert "reach for the handle" in message and task.stages[0].text in message
+    assert "marvl goals drawer-open --camera corner2" in message
+    fewer = dataclasses.replace(task, stages=task.stages[:1])
+    with pytest.raises(GoalError, match="was made for stages"):
+        load_fixed_goals(fewer, camera)
+
+
+def test_manifest_for_other_stage_conditions_is_refused():
+    task, camera = drawer()
+    until = type(task.stages[0].until).parse("tcp_to_obj < 0.2")
+    moved = dataclasses.replace(task, stages=(dataclasses.replace(task.stages[0], until=until), *task.stages[1:]))
+    with pytest.raises(GoalError):
+        load_fixed_goals(moved, camera)
+
+
+def test_goal_set_for_another_camera_pose_is_refused():
+    task = REG.tasks["drawer-open"]
+    camera = dataclasses.replace(REG.camera("drawer-open", "oblique"), position=(1.2, 0.3, 0.9))
+    with pytest.raises(GoalError):
+        load_fixed_goals(task, camera)
+
+
+def register_user_goal_task(tmp_path: Path, goals: list[str]) -> str:
+    name = unique_task_name()
+    stages = REG.tasks["drawer-open"].stages
+    text = textwrap.dedent(f"""\
+        schema = 1
+        [tasks.{name}]
+        suite = "metaworld"
+        backend_task = "drawer-open-v3"
+        instruction = "open the drawer"
+        """)
+    for stage, goal in zip(stages, goals, strict=True):
+        text += f'\n[[tasks.{name}.stages]]\ntext = "{stage.text}"\nuntil = "{stage.until.text}"\ngoal = "{goal}"\n'
+    path = tmp_path / "user.toml"
+    path.write_text(text, encoding="utf-8")
+    marvl_envs.register_file(path)
+    return name
+
+
+def test_user_goal_images_are_used(tmp_path):
+    folder = copy_goal_set(tmp_path / "mine")
+    name = register_user_goal_task(tmp_path, ["mine/drawer-open/corner2/stage-0.png", str(folder / "stage-1.png")])
+    env = gym.make(f"MARVL-{name}-v0", backbone=TINY)
+    try:
+        model = env.unwrapped.reward_model
+        _, info = env.reset(seed=0)
+        assert info["goal_source"] == "fixed" and info["episode_goals_reached"] == 2
+        images = np.stack([np.asarray(Image.open(folder / f"stage-{i}.png").convert("RGB")) for i in range(2)])
+        assert np.allclose(model.pipeline.emb.goals, model.encoder.encode_images(images), atol=1e-6)
+        assert model.fixed_goals.steps == (-1, -1)
+    finally:
+        env.close()
+
+
+def test_missing_user_goal_image_names_path_task_and_stage(tmp_path):
+    folder = copy_goal_set(tmp_path)
+    name = register_user_goal_task(tmp_path, ["missing.png", str(folder / "stage-1.png")])
+    with pytest.raises(GoalError) as exc:
+        gym.make(f"MARVL-{name}-v0", backbone=TINY)
+    message = str(exc.value)
+    assert str(tmp_path / "missing.png") in message and "does not exist" in message
+    assert f"task {name!r}" in message and "stage 0" in message and "user goal" in message
+
+
+# --- marvl render ------------------------------------------------------------------------------------------------
+
+
+def test_cli_render_writes_a_contact_sheet(tmp_path, capsys):
+    out = tmp_path / "sheet.png"
+    assert main(["render", "drawer-open", "--out", str(out)]) == 0
+    assert str(out) in capsys.readouterr().out
+    with Image.open(out) as img:
+        assert img.format == "PNG" and img.width > 200 and img.height > 200
+        sheet = np.asarray(img.convert("RGB"))
+    assert sheet.std() > 10  # not blank
+
+
+def test_cli_render_with_a_tampered_goals_folder_fails_cleanly(tmp_path, capsys):
+    for cam in REG.task_cameras("drawer-open"):
+        copy_goal_set(tmp_path, camera=cam)
+    (tmp_path / "drawer-open" / "corner2" / "stage-1.png").write_bytes(png_bytes(np.zeros((224, 224, 3), np.uint8)))
+    assert main(["render", "drawer-open", "--out", str(tmp_path / "x.png"), "--goals", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert "manifest hash" in err and "stage-1.png" in err
+    assert not (tmp_path / "x.png").exists()
