@@ -14,10 +14,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from marvl_envs.errors import MarvlError
+
 PRECISIONS = ("fp32", "bf16", "fp16")
 
 
-class BackboneError(ValueError):
+class BackboneError(MarvlError):
     """A backbone spec is malformed or names something that does not exist."""
 
 

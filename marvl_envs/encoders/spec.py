@@ -88,7 +88,14 @@ def _lazy(module: str, name: str) -> Factory:
     """A factory that imports ``module`` (torch, open_clip) only when a backbone is built."""
 
     def factory(parsed: BackboneSpec, *, device: str, precision: str) -> Encoder:
-        return getattr(importlib.import_module(module, __package__), name)(parsed, device=device, precision=precision)
+        try:
+            builder = getattr(importlib.import_module(module, __package__), name)
+        except ModuleNotFoundError as exc:  # torch / open_clip are optional extras
+            raise BackboneUnavailable(
+                f"backbone {str(parsed)!r} needs the package {exc.name!r}, which is not installed: "
+                "pip install 'marvl-envs[clip]' (torch + open_clip), or choose reward='sparse'/'dense'"
+            ) from exc
+        return builder(parsed, device=device, precision=precision)
 
     return factory
 
