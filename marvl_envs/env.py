@@ -162,7 +162,7 @@ class MarvlEnv(gym.Env):
             )
             self.params = self.reward_model.params
         else:
-            self.params = resolve_params(reg.reward, self.task_spec.reward, reward_params)
+            self.params = resolve_params(reg.reward, self.task_spec.reward, reward_params)  # no backbone here
         self._frame: np.ndarray | None = None
         self._steps = 0
         self._needs_reset = True

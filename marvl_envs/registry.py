@@ -126,6 +126,7 @@ class Registry:
     cameras: Mapping[str, Mapping[str, CameraSpec]] = field(default_factory=dict)
     tasks: Mapping[str, TaskSpec] = field(default_factory=dict)
     reward: Mapping[str, Any] = field(default_factory=dict)
+    reward_by_backbone: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
 
     def merge(self, other: Registry, where: str = "") -> Registry:
         for kind, mine, theirs in (("suite", self.suites, other.suites), ("task", self.tasks, other.tasks)):
@@ -147,6 +148,7 @@ class Registry:
             cameras=MappingProxyType({s: MappingProxyType(c) for s, c in cameras.items()}),
             tasks=MappingProxyType({**self.tasks, **other.tasks}),
             reward=MappingProxyType(dict(self.reward or other.reward)),
+            reward_by_backbone=MappingProxyType(dict(self.reward_by_backbone or other.reward_by_backbone)),
         )
 
     def check(self, where: str = "") -> None:
@@ -191,6 +193,17 @@ class Registry:
                         f"for {backend}; expected one of {list(BACKEND_CAMERA_KINDS[backend])}"
                     )
 
+    def reward_layers(self, task: str, backbone: str) -> list[Mapping[str, Any]]:
+        """Reward parameter layers, later ones winning: defaults, defaults for this backbone, the task's, the
+        task's for this backbone (then ``gym.make``'s keyword arguments on top)."""
+        spec = self.tasks[task]
+        return [
+            self.reward,
+            self.reward_by_backbone.get(backbone, {}),
+            spec.reward,
+            spec.reward_by_backbone.get(backbone, {}),
+        ]
+
     def task_cameras(self, task: str) -> tuple[str, ...]:
         spec = self.tasks[task]
         return spec.cameras or tuple(self.cameras.get(spec.suite, {}))
@@ -219,14 +232,21 @@ def load_file(path: str | Path) -> Registry:
     _check_keys(data, {"schema": int, "reward": dict, "suites": dict, "cameras": dict, "tasks": dict}, where, "")
     if data.get("schema", SCHEMA_VERSION) != SCHEMA_VERSION:
         raise RegistryError(f"{where}: schema: expected {SCHEMA_VERSION}, got {data['schema']!r}")
-    reward = _parse_reward(data.get("reward", {}), where, "reward") if "reward" in data else {}
+    reward_entry = dict(data.get("reward", {}))
+    top_by_backbone = reward_entry.pop("by_backbone", {})
+    _expect(top_by_backbone, dict, where, "reward.by_backbone", "a table keyed by backbone spec")
+    reward = _parse_reward(reward_entry, where, "reward") if "reward" in data else {}
+    reward_by_backbone = {
+        spec: MappingProxyType(_parse_reward(params, where, f"reward.by_backbone.{spec}"))
+        for spec, params in top_by_backbone.items()
+    }
     suites = {name: _parse_suite(name, entry, where) for name, entry in data.get("suites", {}).items()}
     cameras: dict[str, dict[str, CameraSpec]] = {}
     for suite, cams in data.get("cameras", {}).items():
         _expect(cams, dict, where, f"cameras.{suite}", "a table of cameras")
         cameras[suite] = {name: _parse_camera(suite, name, entry, where) for name, entry in cams.items()}
     tasks = {name: _parse_task(name, entry, path) for name, entry in data.get("tasks", {}).items()}
-    return Registry(suites=suites, cameras=cameras, tasks=tasks, reward=reward)
+    return Registry(suites=suites, cameras=cameras, tasks=tasks, reward=reward, reward_by_backbone=reward_by_backbone)
 
 
 def load_files(paths: Iterable[str | Path], base: Registry | None = None) -> Registry:

@@ -82,6 +82,7 @@ def evaluate_reward(
     switch_cameras: Sequence[str] | None = None,
     held_out_cameras: Sequence[str] | None = None,
     calibration_seed: int = CALIBRATION_SEED,
+    calibration_episode_steps: int | None = None,
     device: str | None = None,
     figures: bool = True,
     progress: bool = True,
@@ -93,6 +94,8 @@ def evaluate_reward(
             the backbone's held-out cameras.
         switch_cameras: the cycle for the camera-switch test (default: all the task's declared cameras).
         held_out_cameras: cameras reported apart as "held-out" (default: those the backbone's config lists).
+        calibration_episode_steps: length of each random calibration episode (default: the env's episode
+            length, as online calibration; shorter gives theta from more layouts).
         figures: write the PNGs (eval.json is always written).
 
     Returns the dict written to ``out_dir/eval.json``.
@@ -129,13 +132,7 @@ def evaluate_reward(
     task_cameras = {t: _cameras_for(t, cameras, held) for t in tasks}
     with tqdm(total=len(tasks), desc=f"eval-reward {spec}", unit="task", disable=not progress) as outer:
         for task in tasks:
-            spec_t = reg.tasks[task]
-            params = resolve_params(
-                reg.reward,
-                spec_t.reward,
-                spec_t.reward_by_backbone.get(spec, {}),
-                {"calibration_steps": calibration_steps},
-            )
+            params = resolve_params(*reg.reward_layers(task, spec), {"calibration_steps": calibration_steps})
             with tqdm(desc=task, unit="step", leave=False, disable=not progress) as bar:
                 per_task[task] = evaluate_task(
                     task,
@@ -150,6 +147,7 @@ def evaluate_reward(
                     switch_every,
                     list(switch_cameras) if switch_cameras else list(reg.task_cameras(task)),
                     bar.update,
+                    calibration_episode_steps,
                 )
             outer.update()
     all_cameras = list(dict.fromkeys(c for cams in task_cameras.values() for c in cams))
@@ -157,6 +155,7 @@ def evaluate_reward(
     result: dict[str, Any] = {
         "backbone": spec,
         "encoder": repr(encoder),
+        "weights_sha256": (getattr(encoder, "config", None) or {}).get("weights_sha256"),
         "tasks": list(tasks),
         "cameras": all_cameras,
         "task_cameras": task_cameras,
@@ -165,6 +164,7 @@ def evaluate_reward(
         "modes": modes,
         "calibration_steps": calibration_steps,
         "calibration_seed": calibration_seed,
+        "calibration_episode_steps": calibration_episode_steps,
         "random_steps": random_steps,
         "switch_every": switch_every,
         "definitions": _definitions(),

@@ -20,15 +20,24 @@ SWITCH_METRICS = ("mean_abs_diff", "max_abs_diff", "relative", "correlation", "s
 
 
 def calibration_episodes(
-    env: Any, encoder: Any, cams: Sequence[CameraSpec], steps: int, first_seed: int, on_step: Callable[[], None]
+    env: Any,
+    encoder: Any,
+    cams: Sequence[CameraSpec],
+    steps: int,
+    first_seed: int,
+    on_step: Callable[[], None],
+    episode_steps: int | None = None,
 ) -> list[Episode]:
-    """Random-action episodes totalling ``steps`` steps (a new seeded episode whenever one ends)."""
+    """Random-action episodes totalling ``steps`` steps; a new seeded episode (layout) every ``episode_steps``.
+
+    ``episode_steps=None``: the env's episode length, as online calibration does (on Meta-World, 500 steps
+    are then one layout; shorter episodes spread theta over several layouts).
+    """
     episodes: list[Episode] = []
     remaining, seed = steps, first_seed
+    length = min(episode_steps or env.max_episode_steps, env.max_episode_steps)
     while remaining > 0:
-        ep = run_episode(
-            env, encoder, seed, "random", lambda t: cams, min(remaining, env.max_episode_steps), None, on_step
-        )
+        ep = run_episode(env, encoder, seed, "random", lambda t: cams, min(remaining, length), None, on_step)
         episodes.append(ep)
         remaining -= ep.n_steps
         seed += 1
@@ -65,6 +74,7 @@ def evaluate_task(
     switch_every: int,
     switch_cameras: Sequence[str],
     on_step: Callable[[], None],
+    calibration_episode_steps: int | None = None,
 ) -> dict[str, Any]:
     """Every metric of one task over ``cameras`` x ``seeds``; also the first seed's curves (``traces``)."""
     from marvl_envs.env import MarvlEnv
@@ -77,9 +87,9 @@ def evaluate_task(
         rewards = {c: CameraReward(encoder, env.task_spec, specs[c], modes, params) for c in cameras}
 
         # 1. calibration (random actions, shared by every mode: same frames, one pipeline per mode)
-        cal = calibration_episodes(
-            env, encoder, list(specs.values()), params.calibration_steps, calibration_seed, on_step
-        )
+        cams = list(specs.values())
+        steps = params.calibration_steps
+        cal = calibration_episodes(env, encoder, cams, steps, calibration_seed, on_step, calibration_episode_steps)
         for c in cameras:
             rewards[c].calibrate([ep.sequence(c) for ep in cal])
 

@@ -74,7 +74,7 @@ class VlmReward:
 
         spec = resolve_backbone(backbone)
         reg, task = catalog.registry(), env.task_spec
-        params = resolve_params(reg.reward, task.reward, task.reward_by_backbone.get(spec, {}), overrides)
+        params = resolve_params(*reg.reward_layers(task.name, spec), overrides)
         if env.camera_spec.name == "inline" and goal_mode == "fixed":
             goal_mode = "episode"  # no shipped images exist for an inline pose: render them per episode
         goals = load_fixed_goals(task, env.camera_spec) if goal_mode == "fixed" else None
