@@ -52,7 +52,9 @@ def evaluate_on_cameras(
         if reward not in ("sparse", "dense"):
             kwargs.update(backbone=backbone, calibration="auto")
         env = gym.make(f"MARVL-{task}-{camera}-v0", **kwargs)
-        successes, lengths, r_vlm = [], [], []
+        successes: list[bool] = []
+        lengths: list[int] = []
+        r_vlm: list[float] = []
         for episode in range(episodes):
             obs, _ = env.reset(seed=seed + episode)
             done, success, t = False, False, 0

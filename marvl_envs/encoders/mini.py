@@ -173,7 +173,9 @@ class MiniEncoder(Encoder):
             raise BackboneError(f"backbone 'mini': {weights} does not fit its config's architecture: {exc}") from None
         self.tower = tower.to(self.device).eval().requires_grad_(False)
         self._text_model = load_text_model(self.device)
-        text_dim = int(self._text_model.get_sentence_embedding_dimension())
+        dim_of = getattr(self._text_model, "get_embedding_dimension", None)  # renamed in sentence-transformers 5
+        dim_of = dim_of or self._text_model.get_sentence_embedding_dimension
+        text_dim = int(dim_of())
         if text_dim != embed_dim:
             raise BackboneError(f"backbone 'mini': image tower is {embed_dim}-d but the text model is {text_dim}-d")
         self._dtype = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}[self.precision]

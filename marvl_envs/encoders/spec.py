@@ -62,6 +62,7 @@ class _Kind:
     factory: Factory
     forms: tuple[str, ...]
     takes_arg: bool
+    optional_arg: bool = False  # a form `kind[:<arg>]`: the bare kind is valid too
 
 
 _KINDS: dict[str, _Kind] = {}
@@ -81,7 +82,8 @@ def register_backbone_kind(
     old = _KINDS.get(kind)
     if old is not None and old.factory is not factory and not replace:
         raise ValueError(f"backbone kind {kind!r} is already registered; pass replace=True to override")
-    _KINDS[kind] = _Kind(factory, forms, any(f.startswith(kind + ":") for f in forms))
+    optional = any(f.startswith(kind + "[:") for f in forms)
+    _KINDS[kind] = _Kind(factory, forms, optional or any(f.startswith(kind + ":") for f in forms), optional)
 
 
 def _lazy(module: str, name: str) -> Factory:
@@ -186,7 +188,7 @@ def parse_backbone(spec: str | BackboneSpec | None) -> BackboneSpec:
             weights = os.path.abspath(os.path.expanduser(weights))  # one cache key per file
         return BackboneSpec(kind, arch, weights)
     rest = rest.strip()
-    if entry.takes_arg and not rest:
+    if entry.takes_arg and not rest and not entry.optional_arg:
         raise _spec_error(text, f"backbone kind {kind!r} needs an argument after ':'", near=kind)
     if sep and not entry.takes_arg:
         raise _spec_error(text, f"backbone kind {kind!r} takes no argument", near=kind)

@@ -62,7 +62,9 @@ class CollectConfig:
     panda_frames_per_episode: int = 12  # PyBullet renders cost ~4x MuJoCo's: fewer frames per episode
 
     def key(self) -> str:
-        blob = json.dumps({"v": DATA_VERSION, **asdict(self)}, sort_keys=True)
+        """Cache folder name: every field but ``tasks`` (a task's frames do not depend on the others)."""
+        fields = {k: v for k, v in asdict(self).items() if k != "tasks"}
+        blob = json.dumps({"v": DATA_VERSION, **fields}, sort_keys=True)
         return hashlib.sha256(blob.encode()).hexdigest()[:12]
 
 
@@ -116,8 +118,9 @@ def random_mujoco_pose(rng: np.random.Generator, suite: str, held_out: Sequence[
     distance = rng.uniform(0.8, 1.8)
     position = lookat - distance * forward
     return CameraSpec(
-        suite=suite, name="random-pose", kind="pose", position=tuple(float(v) for v in position),
-        lookat=tuple(float(v) for v in lookat), fovy=float(rng.uniform(40.0, 65.0)),
+        suite=suite, name="random-pose", kind="pose",
+        position=(float(position[0]), float(position[1]), float(position[2])),
+        lookat=(float(lookat[0]), float(lookat[1]), float(lookat[2])), fovy=float(rng.uniform(40.0, 65.0)),
     )  # fmt: skip
 
 
@@ -196,7 +199,7 @@ def collect_task(task_name: str, config: CollectConfig) -> dict[str, Any]:
     adapter = make_adapter(task, reg.camera(task_name, None), suite.image_size, suite.render_quality, "flat")
     n_stages = len(task.stages)
     out = TaskFrames()
-    stats = {"episodes": 0, "failed_episodes": 0, "dropped_frames": 0}
+    stats: dict[str, float] = {"episodes": 0, "failed_episodes": 0, "dropped_frames": 0}
     is_panda = suite.backend == "panda"
     t0 = time.perf_counter()
     try:
@@ -293,7 +296,7 @@ def _atomic_savez(path: Path, arrays: dict[str, np.ndarray]) -> None:
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".npz")
     os.close(fd)
     try:
-        np.savez_compressed(tmp, **arrays)
+        np.savez_compressed(tmp, **arrays)  # type: ignore[arg-type]
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)

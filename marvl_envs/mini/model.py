@@ -62,7 +62,8 @@ class MiniImageTower(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """x: float (N, 3, S, S) in [0, 1] at ``input_size`` -> (N, embed_dim) unnormalised features."""
-        h = self.features((x - self.mean) / self.std)
+        mean, std = self.get_buffer("mean"), self.get_buffer("std")
+        h = self.features((x - mean) / std)
         pooled = torch.cat([h.mean(dim=(2, 3)), h.amax(dim=(2, 3))], dim=1)
         return self.head(pooled)
 

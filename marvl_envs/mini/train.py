@@ -7,7 +7,8 @@ the clip score against later stage texts / the instruction rises, goal frames of
 e(l_k) whatever the seed or view (what stage detection needs), and TDP has a direction to project on.
 
 Loss: cosine regression + soft-label InfoNCE of each image against the batch's targets (labels are
-softmax(target-target similarity / 0.02), so frames with near-identical targets are not negatives).
+softmax(target-target similarity / 0.02), so frames with near-identical targets are not negatives), each
+frame weighted by 1 + 2 p^2 so stage-end (goal-like) frames land precisely on e(l_k).
 Augmentation: small random affine (zoom, roll, shift) + colour jitter, on the 64 px batch.
 
 Reproducibility: data and training are seeded; ``torch.use_deterministic_algorithms(True)`` and a fixed
@@ -43,7 +44,7 @@ EVAL_SEEDS = (100, 101, 102, 103, 104)  # held out: never collected for training
 
 @dataclass(frozen=True)
 class TrainConfig:
-    steps: int = 3000
+    steps: int = 4000
     batch_size: int = 128
     lr: float = 2e-3
     min_lr: float = 2e-5
@@ -52,6 +53,7 @@ class TrainConfig:
     temperature: float = 0.05  # InfoNCE logits
     target_temperature: float = 0.02  # soft labels from target-target cosine
     nce_weight: float = 0.5
+    end_weight: float = 2.0  # per-frame loss weight 1 + end_weight * p^2: stage-end (goal-like) frames count more
     aug_prob: float = 0.9
     max_zoom: float = 0.12  # scale in [1 - z, 1 + z]
     max_roll_deg: float = 10.0  # named cameras have roll, free cameras do not
@@ -140,14 +142,17 @@ def augment(x: torch.Tensor, cfg: TrainConfig, gen: torch.Generator) -> torch.Te
     return x.clamp_(0.0, 1.0)
 
 
-def losses(feats: torch.Tensor, targets: torch.Tensor, cfg: TrainConfig) -> tuple[torch.Tensor, torch.Tensor]:
+def losses(
+    feats: torch.Tensor, targets: torch.Tensor, cfg: TrainConfig, weights: torch.Tensor | None = None
+) -> tuple[torch.Tensor, torch.Tensor]:
     """(cosine regression, soft-label InfoNCE) for unnormalised image features vs unit targets."""
     f = F.normalize(feats, dim=1)
-    regression = (1.0 - (f * targets).sum(dim=1)).mean()
+    w = torch.ones(len(f)) if weights is None else weights / weights.mean()
+    regression = ((1.0 - (f * targets).sum(dim=1)) * w).mean()
     logits = f @ targets.T / cfg.temperature
     with torch.no_grad():
         soft = torch.softmax(targets @ targets.T / cfg.target_temperature, dim=1)
-    nce = -(soft * torch.log_softmax(logits, dim=1)).sum(dim=1).mean()
+    nce = (-(soft * torch.log_softmax(logits, dim=1)).sum(dim=1) * w).mean()
     return regression, nce
 
 
@@ -161,9 +166,12 @@ def _lr_at(step: int, cfg: TrainConfig) -> float:
 # --- training ---------------------------------------------------------------------------------------------------
 def fit(
     frames: np.ndarray, targets: np.ndarray, arch: dict[str, Any], cfg: TrainConfig, seed: int,
-    seconds_budget: float | None = None,
+    seconds_budget: float | None = None, progress: np.ndarray | None = None,
 ) -> tuple[MiniImageTower, dict[str, Any]]:  # fmt: skip
-    """Train a tower on uint8 (N, S, S, 3) frames and unit (N, D) targets; returns (tower, log)."""
+    """Train a tower on uint8 (N, S, S, 3) frames and unit (N, D) targets; returns (tower, log).
+
+    ``progress`` (N,): within-stage progress of each frame (0 for random-action frames), for ``end_weight``.
+    """
     from tqdm.auto import tqdm
 
     torch.manual_seed(seed)
@@ -179,6 +187,8 @@ def fit(
     )
     images = torch.from_numpy(frames)  # (N, S, S, 3) uint8, permuted per batch
     tgt = torch.from_numpy(targets)
+    p = torch.zeros(len(frames)) if progress is None else torch.from_numpy(progress.astype(np.float32))
+    sample_weight = 1.0 + cfg.end_weight * p**2
     n = len(frames)
     order = rng.permutation(n)
     cursor = 0
@@ -201,7 +211,7 @@ def fit(
             group["lr"] = _lr_at(step, cfg)
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
             feats = tower(x)
-        reg, nce = losses(feats.float(), tgt[idx], cfg)
+        reg, nce = losses(feats.float(), tgt[idx], cfg, sample_weight[idx] if cfg.end_weight else None)
         loss = reg + cfg.nce_weight * nce
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -247,18 +257,19 @@ def write_weights(out_dir: Path, tower: MiniImageTower, config: dict[str, Any]) 
 @contextlib.contextmanager
 def _torch_settings(threads: int) -> Iterator[None]:
     """Fixed threads + deterministic algorithms for training; the caller's settings come back afterwards."""
-    det = torch.utils.deterministic  # type: ignore[attr-defined]
-    saved = (torch.get_num_threads(), torch.are_deterministic_algorithms_enabled(), det.fill_uninitialized_memory)
+    det = torch.utils.deterministic
+    fill = "fill_uninitialized_memory"
+    saved = (torch.get_num_threads(), torch.are_deterministic_algorithms_enabled(), getattr(det, fill))
     torch.set_num_threads(threads)
     torch.use_deterministic_algorithms(True)
     # with deterministic algorithms torch also NaN-fills every new tensor by default: ~20% of step time here
-    det.fill_uninitialized_memory = False
+    setattr(det, fill, False)
     try:
         yield
     finally:
         torch.set_num_threads(saved[0])
         torch.use_deterministic_algorithms(saved[1])
-        det.fill_uninitialized_memory = saved[2]
+        setattr(det, fill, saved[2])
 
 
 def _versions() -> dict[str, str]:
@@ -314,7 +325,8 @@ def train_backbone(
     mean, std = channel_stats(data["frames"], seed=seed)
     arch = {**DEFAULT_ARCH, "input_size": collect_cfg.image_size, "mean": mean, "std": std}
     with _torch_settings(cfg.threads):
-        tower, fit_log = fit(data["frames"], targets, arch, cfg, seed, seconds_budget)
+        progress = np.where(data["source"] == data_mod.SOURCE_RANDOM, 0.0, data["progress"])
+        tower, fit_log = fit(data["frames"], targets, arch, cfg, seed, seconds_budget, progress)
 
     counts = {
         "frames": len(data["frames"]),
@@ -389,8 +401,13 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--steps", type=int, default=None)
     p.add_argument("--workers", type=int, default=None)
     p.add_argument("--tasks", nargs="*", default=None)
+    p.add_argument("--end-weight", type=float, default=None)
     a = p.parse_args(argv)
-    cfg = TrainConfig() if a.steps is None else TrainConfig(steps=a.steps)
+    cfg = TrainConfig()
+    if a.steps is not None:
+        cfg = replace(cfg, steps=a.steps)
+    if a.end_weight is not None:
+        cfg = replace(cfg, end_weight=a.end_weight)
     out = train_backbone(a.out_dir, seconds_budget=a.seconds, quick=a.quick, seed=a.seed, tasks=a.tasks,
                          workers=a.workers, train_config=cfg)  # fmt: skip
     print(f"wrote {out}")
