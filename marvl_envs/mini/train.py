@@ -248,7 +248,9 @@ def write_weights(out_dir: Path, tower: MiniImageTower, config: dict[str, Any]) 
 
     out_dir.mkdir(parents=True, exist_ok=True)
     state = {k: v.detach().contiguous().cpu() for k, v in tower.state_dict().items()}
-    _atomic_write_bytes(out_dir / WEIGHTS_FILE, save(state, metadata={"format": "pt", "arch": tower.arch["name"]}))
+    # one metadata key only: safetensors writes metadata in hash-map order, so two keys make the bytes (and sha256)
+    # differ between identical runs; the architecture lives in config.json
+    _atomic_write_bytes(out_dir / WEIGHTS_FILE, save(state, metadata={"format": "pt"}))
     config = {**config, "weights_file": WEIGHTS_FILE, "weights_sha256": file_sha256(out_dir / WEIGHTS_FILE)}
     _atomic_write_bytes(out_dir / CONFIG_FILE, (json.dumps(config, indent=2) + "\n").encode())
     return out_dir
