@@ -111,13 +111,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
-PAPER_TASKS = (
-    "button-press-topdown", "door-open", "drawer-open", "push", "window-open", "window-close", "drawer-close", "reach",
-)  # fmt: skip
-
-
 def cmd_eval_reward(args: argparse.Namespace) -> int:
-    from marvl_envs.evaluation import evaluate_reward
+    from marvl_envs.evaluation import PAPER_TASKS, evaluate_reward
     from marvl_envs.evaluation.report import summary_table
 
     tasks = list(PAPER_TASKS) if args.tasks == ["paper"] else args.tasks

@@ -23,7 +23,6 @@ import json
 import math
 import os
 import platform
-import tempfile
 import time
 from collections.abc import Iterator
 from dataclasses import asdict, dataclass, replace
@@ -35,6 +34,7 @@ import torch
 import torch.nn.functional as F
 
 from marvl_envs import catalog
+from marvl_envs.fileio import atomic_write
 from marvl_envs.mini import data as data_mod
 from marvl_envs.mini.model import DEFAULT_ARCH, MiniImageTower, count_parameters
 
@@ -64,18 +64,7 @@ class TrainConfig:
     log_every: int = 100
 
 
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+_atomic_write_bytes = atomic_write  # temp file + fsync + os.replace
 
 
 # --- targets ----------------------------------------------------------------------------------------------------
