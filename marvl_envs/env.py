@@ -140,13 +140,13 @@ class MarvlEnv(gym.Env):
         self.terminate_on_success = bool(terminate_on_success)
         self.invalid_action = invalid_action
         self.sim_render_quality, self.observation_form = quality, observation
+        self.mode: RewardMode = get_mode(reward or reg.reward.get("mode", "marvl"))  # before building a simulator
         self.sim = make_adapter(self.task_spec, self.camera_spec, self.image_size, quality, observation)
         self.observation_space = self.sim.observation_space
         self.action_space = self.sim.action_space
         declared = self.task_spec.max_episode_steps or suite.max_episode_steps
         self.max_episode_steps = min(declared or self.sim.max_episode_steps, self.sim.max_episode_steps)
 
-        self.mode: RewardMode = get_mode(reward or reg.reward.get("mode", "marvl"))
         self.reward_model = None
         if self.mode.uses_vlm:
             from marvl_envs.reward.vlm import VlmReward
