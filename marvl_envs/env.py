@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import os
 from collections.abc import Mapping
-from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
@@ -29,7 +28,7 @@ from marvl_envs.registry import (
     TaskSpec,
     camera_from_mapping,
 )
-from marvl_envs.reward.modes import MODES, RewardMode, get_mode, resolve_params
+from marvl_envs.reward.modes import RewardMode, get_mode, resolve_params
 from marvl_envs.sim.base import SimAdapter
 
 INVALID_ACTION_POLICIES = ("raise", "clip")
@@ -312,8 +311,4 @@ _MAKE_OPTIONS = (
 )
 
 
-def goals_root() -> Path:
-    return catalog.data_dir("goals")
-
-
-__all__ = ["MODES", "MarvlEnv", "make_adapter"]
+__all__ = ["MarvlEnv", "make_adapter"]

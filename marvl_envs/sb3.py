@@ -22,6 +22,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecMonitor
 
 from marvl_envs import catalog
 from marvl_envs.env import MarvlEnv
+from marvl_envs.vector import share_calibrator
 
 
 class MarvlBatchedVecEnv(DummyVecEnv):
@@ -31,11 +32,7 @@ class MarvlBatchedVecEnv(DummyVecEnv):
 
     def __init__(self, n_envs: int, **env_kwargs: Any) -> None:
         super().__init__([lambda: MarvlEnv(**env_kwargs) for _ in range(n_envs)])
-        first = self.envs[0]
-        if first.reward_model is not None:  # one threshold for all sub-envs
-            for env in self.envs[1:]:
-                assert env.reward_model is not None
-                env.reward_model.pipeline.calibrator = first.reward_model.calibrator
+        share_calibrator(self.envs)
 
     def step_wait(self) -> Any:
         partials = [env.step_simulation(action) for env, action in zip(self.envs, self.actions, strict=True)]

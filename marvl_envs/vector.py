@@ -23,6 +23,16 @@ from gymnasium.vector.utils import batch_space, concatenate, create_empty_array
 from marvl_envs.env import MarvlEnv
 
 
+def share_calibrator(envs: list[MarvlEnv]) -> None:
+    """Give every sub-env the first one's CTS calibrator, so a vector env has one threshold."""
+    first = envs[0].reward_model
+    if first is None:
+        return
+    for env in envs[1:]:
+        assert env.reward_model is not None
+        env.reward_model.pipeline.calibrator = first.calibrator
+
+
 class MarvlVectorEnv(VectorEnv):
     """N :class:`MarvlEnv` sub-envs with batched encoding.
 
@@ -44,11 +54,7 @@ class MarvlVectorEnv(VectorEnv):
         if max_episode_steps is not None:
             for env in self.envs:
                 env.max_episode_steps = min(env.max_episode_steps, int(max_episode_steps))
-        if first.reward_model is not None:  # one threshold for all sub-envs
-            shared = first.reward_model.calibrator
-            for env in self.envs[1:]:
-                assert env.reward_model is not None
-                env.reward_model.pipeline.calibrator = shared
+        share_calibrator(self.envs)
         self.num_envs = num_envs
         self.single_observation_space = first.observation_space
         self.single_action_space = first.action_space

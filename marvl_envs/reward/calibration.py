@@ -14,12 +14,10 @@ Example:
 
 from __future__ import annotations
 
-import contextlib
 import hashlib
 import json
 import math
 import os
-import tempfile
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from datetime import datetime, timezone
@@ -29,6 +27,7 @@ from typing import Any
 import numpy as np
 
 from marvl_envs.errors import MarvlError
+from marvl_envs.fileio import atomic_write
 
 FORMAT, VERSION = "marvl-calibration", 1
 ParamValue = bool | int | float | str
@@ -129,25 +128,7 @@ def save_calibration(
         raise ValueError(f"calibration `extra` must be JSON-able with finite floats: {e}") from e
     text = json.dumps(record, indent=2, sort_keys=True, allow_nan=False) + "\n"
 
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, 0o644)  # mkstemp makes 0600; calibration files are shared, not secret
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-        raise
-    with contextlib.suppress(OSError):  # persist the rename too (POSIX); the data itself is already safe
-        dfd = os.open(path.parent, os.O_RDONLY)
-        try:
-            os.fsync(dfd)
-        finally:
-            os.close(dfd)
+    atomic_write(path, text.encode("utf-8"))  # temp file + fsync + os.replace: never half a file
 
 
 def read_calibration(path: PathArg, env_id: str | None = None) -> dict[str, Any]:
