@@ -91,3 +91,16 @@ def make_env() -> Callable[..., gym.Env]:
     yield make
     for env in envs:
         env.close()
+
+
+@pytest.fixture(scope="module")
+def torch_first():
+    """For VLM-env test modules: open_clip before any EGL context (a triton/Mesa LLVM clash segfaults
+    otherwise), and one torch thread (tiny-random is ~60x slower oversubscribed on a busy CPU)."""
+    import open_clip  # noqa: F401
+    import torch
+
+    old = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(old)

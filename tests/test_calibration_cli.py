@@ -19,17 +19,7 @@ DRAWER = "MARVL-drawer-open-v0"
 STEPS = 30
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _torch_first():
-    """See tests/test_reward_modes.py: open_clip before any EGL context (a triton/Mesa LLVM clash segfaults
-    otherwise), and one torch thread (tiny-random is ~60x slower oversubscribed on a busy CPU)."""
-    import open_clip  # noqa: F401
-    import torch
-
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
+pytestmark = pytest.mark.usefixtures("torch_first")
 
 
 @pytest.fixture(scope="module")

@@ -32,17 +32,7 @@ MIN_DIFF = 0.5  # mean |pixel difference| between a stage goal and the frame bef
 _counter = itertools.count()
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _torch_first():
-    """See tests/test_reward_modes.py: open_clip before any EGL context (a triton/Mesa LLVM clash segfaults
-    otherwise), and one torch thread (tiny-random is ~60x slower oversubscribed on a busy CPU)."""
-    import open_clip  # noqa: F401
-    import torch
-
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
+pytestmark = pytest.mark.usefixtures("torch_first")
 
 
 def unique_task_name() -> str:

@@ -26,17 +26,7 @@ REGISTRY = REPO_ROOT / "registry" / "metaworld_tasks.toml"
 TASK_KEYS = {"suite", "backend_task", "instruction", "baseline", "stages"}
 STAGE_KEYS = {"text", "until"}
 FINAL_UNTIL = "success > 0.5"
-# the eight Meta-World tasks evaluated in the MARVL paper
-PAPER_TASKS = (
-    "button-press-topdown",
-    "door-open",
-    "drawer-open",
-    "push",
-    "window-open",
-    "window-close",
-    "drawer-close",
-    "reach",
-)
+from marvl_envs.evaluation import PAPER_TASKS  # noqa: E402 - the eight tasks of the MARVL paper
 
 
 def _load() -> dict[str, dict[str, Any]]:

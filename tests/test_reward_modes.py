@@ -48,20 +48,7 @@ def unique_task_name() -> str:
     return f"rm-{os.getpid()}-{next(_counter)}-{uuid.uuid4().hex[:6]}"
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _torch_first():
-    """Two work-arounds, neither changes a number:
-    - open_clip (torchvision -> torch._dynamo -> triton) is imported before any MuJoCo EGL context exists:
-      loading triton's LLVM after Mesa's llvmpipe segfaults (see test_vlm_env_after_a_rendered_env_does_not_crash);
-    - one torch intra-op thread: the default oversubscribes a busy 2-core box and tiny-random then takes
-      ~250 ms per frame instead of ~4 ms."""
-    import open_clip  # noqa: F401
-    import torch
-
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
+pytestmark = pytest.mark.usefixtures("torch_first")
 
 
 def n_stages_of(env_id: str) -> int:
