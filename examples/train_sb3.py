@@ -63,6 +63,10 @@ def main() -> None:
     parser.add_argument("--learning-starts", type=int, default=PAPER["learning_starts"])
     parser.add_argument("--calibration", default="auto", help="calibration file, 'auto', or 'online'")
     parser.add_argument("--out", type=Path, default=Path("runs"))
+    parser.add_argument("--log-interval", type=int, default=4, help="episodes between log rows")
+    parser.add_argument(
+        "--stats-window", type=int, default=100, help="episodes the logged success rate averages over (SB3: 100)"
+    )
     args = parser.parse_args()
 
     calibration = None if args.calibration == "online" else args.calibration
@@ -79,6 +83,7 @@ def main() -> None:
         learning_starts=min(args.learning_starts, args.steps),
         policy_kwargs={"net_arch": NET},
         seed=args.seed,
+        stats_window_size=args.stats_window,
         verbose=1,
     )
     if args.algo == "sac":
@@ -88,7 +93,7 @@ def main() -> None:
         model = TD3("MlpPolicy", venv, action_noise=noise, **common)
     name = f"{args.env}-{args.algo}-{args.reward}-{args.backbone}-s{args.seed}"
     model.set_logger(configure(str(args.out / name), ["stdout", "csv", "tensorboard"]))
-    model.learn(total_timesteps=args.steps, callback=RewardDiagnostics(), log_interval=4)
+    model.learn(total_timesteps=args.steps, callback=RewardDiagnostics(), log_interval=args.log_interval)
     model.save(args.out / name / "model")
     print(f"saved {args.out / name / 'model.zip'}")
 

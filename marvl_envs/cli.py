@@ -1,4 +1,4 @@
-"""``marvl`` command line: list ids, generate goal images, contact sheets, calibration, demo.
+"""``marvl`` command line: ids, goal images, contact sheets, calibration, demo, evaluation, data, fine-tuning.
 
 Run ``marvl <command> --help`` for each command's options.
 """
@@ -133,6 +133,61 @@ def cmd_train_backbone(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_collect(args: argparse.Namespace) -> int:
+    from marvl_envs.evaluation import PAPER_TASKS
+    from marvl_envs.finetune.collect import CollectConfig, collect_multiview
+
+    if args.tasks == ["paper"]:
+        tasks = list(PAPER_TASKS)
+    elif args.tasks == ["all"]:
+        tasks = list(catalog.registry().tasks)
+    else:
+        tasks = args.tasks
+    config = CollectConfig(
+        tasks=tuple(tasks), images=args.images, views=args.views, seed=args.seed, image_size=args.image_size
+    )
+    path = collect_multiview(config, args.out, overwrite=args.overwrite)
+    n_scenes = config.images // config.views
+    print(
+        f"wrote {n_scenes * config.views} images ({n_scenes} scenes x {config.views} views, {len(tasks)} tasks) "
+        f"to {path}/images and {path / 'manifest.json'}"
+    )
+    return 0
+
+
+def cmd_finetune(args: argparse.Namespace) -> int:
+    import logging
+
+    from marvl_envs.finetune.collect import CollectConfig, collect_multiview
+    from marvl_envs.finetune.train import FinetuneConfig, finetune
+
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    out = Path(args.out)
+    config = FinetuneConfig.smoke(args.backbone or "tiny-random") if args.smoke else FinetuneConfig(
+        **({"backbone": args.backbone} if args.backbone else {}))  # fmt: skip
+    overrides = {"epochs": tuple(args.epochs) if args.epochs else None, "batch_size": args.batch_size, "lr": args.lr,
+                 "seed": args.seed, "perceptual": args.perceptual}  # fmt: skip
+    config = FinetuneConfig.from_json({**config.to_json(), **{k: v for k, v in overrides.items() if v is not None}})
+    data = args.data
+    if data is None:
+        if not args.smoke:
+            raise MarvlError("--data is required (a folder written by `marvl collect`); or pass --smoke")
+        data = out.parent / f"{out.name}-data"  # the smoke run collects its own few images beside the run
+        if not (data / "manifest.json").is_file():
+            smoke_data = CollectConfig(tasks=("drawer-open", "reach"), images=12, views=3, image_size=64)
+            collect_multiview(smoke_data, data)
+    finetune(data, out, config, device=args.device, overwrite=args.overwrite)
+    print(f"wrote {out / 'model.safetensors'} and {out / 'config.json'}: use backbone='finetuned:{out}'")
+    if args.report:
+        from marvl_envs.finetune.report import format_report
+        from marvl_envs.finetune.run_report import write_finetune_report
+
+        report = write_finetune_report(out, args.report_data, device=args.device or "cpu")
+        print(format_report(report))
+        print(f"wrote the report (report.json, tsne.png, similarity.png, reconstructions.png) to {out / 'report'}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="marvl", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -205,6 +260,32 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seconds", type=float, help="training time budget in seconds")
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=cmd_train_backbone)
+
+    p = sub.add_parser("collect", help="render the multi-view data set for scene-view fine-tuning (images + manifest)")
+    p.add_argument("--out", type=Path, required=True, help="output folder (written whole or not at all)")
+    p.add_argument("--images", type=int, default=500, help="total images; scenes = images // views (default 500)")
+    p.add_argument("--views", type=int, default=5, help="camera poses per suite, each scene seen from all (default 5)")
+    p.add_argument("--tasks", nargs="+", default=["paper"], help="task names, 'paper' (the paper's 8) or 'all'")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--image-size", type=int, default=224, help="square image side in pixels (default 224)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing data set at --out")
+    p.set_defaults(func=cmd_collect)
+
+    p = sub.add_parser("finetune", help="scene-view decomposition fine-tune of a backbone's image tower")
+    p.add_argument("--data", type=Path, help="multi-view data set from `marvl collect`")
+    p.add_argument("--out", type=Path, required=True, help="run folder (an interrupted run there is resumed)")
+    p.add_argument("--backbone", help="backbone to fine-tune (default: the paper's CLIP; --smoke: tiny-random)")
+    p.add_argument("--smoke", action="store_true", help="a few images, a small backbone, 1 epoch per stage (CPU)")
+    p.add_argument("--epochs", type=int, nargs=3, metavar=("S1", "S2", "S3"), help="epochs per stage (30 30 30)")
+    p.add_argument("--batch-size", type=int)
+    p.add_argument("--lr", type=float)
+    p.add_argument("--seed", type=int)
+    p.add_argument("--perceptual", choices=("lpips", "ssim"), help="lpips (falls back to 1-SSIM, logged) or ssim")
+    p.add_argument("--device", help="cpu / cuda (default: cuda if available)")
+    p.add_argument("--overwrite", action="store_true", help="start over instead of resuming")
+    p.add_argument("--report", action="store_true", help="write t-SNE, similarity and reconstruction figures")
+    p.add_argument("--report-data", type=Path, help="data set for the report (default: the training data)")
+    p.set_defaults(func=cmd_finetune)
     return parser
 
 

@@ -132,7 +132,9 @@ def evaluate_reward(
     task_cameras = {t: _cameras_for(t, cameras, held) for t in tasks}
     with tqdm(total=len(tasks), desc=f"eval-reward {spec}", unit="task", disable=not progress) as outer:
         for task in tasks:
-            params = resolve_params(*reg.reward_layers(task, spec), {"calibration_steps": calibration_steps})
+            params = resolve_params(
+                *reg.reward_layers(task, getattr(encoder, "reward_key", spec)), {"calibration_steps": calibration_steps}
+            )
             with tqdm(desc=task, unit="step", leave=False, disable=not progress) as bar:
                 per_task[task] = evaluate_task(
                     task,

@@ -73,11 +73,12 @@ class VlmReward:
 
         spec = resolve_backbone(backbone)
         reg, task = catalog.registry(), env.task_spec
-        params = resolve_params(*reg.reward_layers(task.name, spec), overrides)
+        encoder = get_encoder(spec, device=device, precision=precision)
+        # a derived backbone (finetuned:<dir>) takes the registry's reward settings of the backbone it came from
+        params = resolve_params(*reg.reward_layers(task.name, getattr(encoder, "reward_key", spec)), overrides)
         if env.camera_spec.name == "inline" and goal_mode == "fixed":
             goal_mode = "episode"  # no shipped images exist for an inline pose: render them per episode
         goals = load_fixed_goals(task, env.camera_spec) if goal_mode == "fixed" else None
-        encoder = get_encoder(spec, device=device, precision=precision)
         if calibration == "auto":  # the file `marvl calibrate` writes by default, when it exists
             from marvl_envs.calibrate import default_calibration_path
 

@@ -1,0 +1,1 @@
+"""Scene-view decomposition fine-tuning (paper section 3.1, Appendix C)."""
