@@ -166,7 +166,7 @@ def cmd_finetune(args: argparse.Namespace) -> int:
     config = FinetuneConfig.smoke(args.backbone or "tiny-random") if args.smoke else FinetuneConfig(
         **({"backbone": args.backbone} if args.backbone else {}))  # fmt: skip
     overrides = {"epochs": tuple(args.epochs) if args.epochs else None, "batch_size": args.batch_size, "lr": args.lr,
-                 "seed": args.seed, "perceptual": args.perceptual}  # fmt: skip
+                 "warmup_epochs": args.warmup_epochs, "seed": args.seed, "perceptual": args.perceptual}  # fmt: skip
     config = FinetuneConfig.from_json({**config.to_json(), **{k: v for k, v in overrides.items() if v is not None}})
     data = args.data
     if data is None:
@@ -279,6 +279,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--epochs", type=int, nargs=3, metavar=("S1", "S2", "S3"), help="epochs per stage (30 30 30)")
     p.add_argument("--batch-size", type=int)
     p.add_argument("--lr", type=float)
+    p.add_argument("--warmup-epochs", type=int, help="linear warm-up before the cosine decay (5)")
     p.add_argument("--seed", type=int)
     p.add_argument("--perceptual", choices=("lpips", "ssim"), help="lpips (falls back to 1-SSIM, logged) or ssim")
     p.add_argument("--device", help="cpu / cuda (default: cuda if available)")

@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from marvl_envs.evaluation.report import to_jsonable
 from marvl_envs.fileio import atomic_write
 
 METRIC_KEYS = ("silhouette_task", "silhouette_view", "knn_task_accuracy", "knn_view_accuracy")
@@ -333,26 +334,6 @@ def _plot_reconstructions(path: Path, rows: Mapping[str, np.ndarray]) -> None:
 # ---------------------------------------------------------------- report
 
 
-def _jsonable(obj: Any) -> Any:
-    """numpy -> Python, NaN/inf -> None (strict JSON), Path -> str."""
-    if isinstance(obj, Mapping):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return _jsonable(obj.tolist())
-    if isinstance(obj, bool | np.bool_):
-        return bool(obj)
-    if isinstance(obj, int | np.integer):
-        return int(obj)
-    if isinstance(obj, float | np.floating):
-        value = float(obj)
-        return value if math.isfinite(value) else None
-    if isinstance(obj, Path):
-        return str(obj)
-    return obj
-
-
 def _task_beats_view(metrics: Mapping[str, float]) -> bool:
     """silhouette_task > silhouette_view; False when either is nan."""
     return bool(metrics["silhouette_task"] > metrics["silhouette_view"])
@@ -450,7 +431,7 @@ def write_report(
     )
     if rows:
         _plot_reconstructions(out / "reconstructions.png", rows)
-    text = json.dumps(_jsonable(report), indent=1, allow_nan=False) + "\n"
+    text = json.dumps(to_jsonable(report), indent=1, allow_nan=False) + "\n"
     atomic_write(out / "report.json", text.encode())
     return report
 
