@@ -165,7 +165,8 @@ def cmd_finetune(args: argparse.Namespace) -> int:
     out = Path(args.out)
     config = FinetuneConfig.smoke(args.backbone or "tiny-random") if args.smoke else FinetuneConfig(
         **({"backbone": args.backbone} if args.backbone else {}))  # fmt: skip
-    overrides = {"epochs": tuple(args.epochs) if args.epochs else None, "batch_size": args.batch_size, "lr": args.lr,
+    overrides = {"epochs": tuple(args.epochs) if args.epochs else None, "batch_size": args.batch_size,
+                 "grad_accumulation": args.grad_accumulation, "lr": args.lr,
                  "warmup_epochs": args.warmup_epochs, "seed": args.seed, "perceptual": args.perceptual}  # fmt: skip
     config = FinetuneConfig.from_json({**config.to_json(), **{k: v for k, v in overrides.items() if v is not None}})
     data = args.data
@@ -277,7 +278,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--backbone", help="backbone to fine-tune (default: the paper's CLIP; --smoke: tiny-random)")
     p.add_argument("--smoke", action="store_true", help="a few images, a small backbone, 1 epoch per stage (CPU)")
     p.add_argument("--epochs", type=int, nargs=3, metavar=("S1", "S2", "S3"), help="epochs per stage (30 30 30)")
-    p.add_argument("--batch-size", type=int)
+    p.add_argument("--batch-size", type=int, help="images per batch (32)")
+    p.add_argument("--grad-accumulation", type=int, help="batches per optimiser step (2)")
     p.add_argument("--lr", type=float)
     p.add_argument("--warmup-epochs", type=int, help="linear warm-up before the cosine decay (5)")
     p.add_argument("--seed", type=int)

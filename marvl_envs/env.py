@@ -19,7 +19,7 @@ import numpy as np
 from gymnasium import spaces
 
 from marvl_envs import catalog
-from marvl_envs.errors import MarvlError, unknown_choice
+from marvl_envs.errors import MarvlError, unknown_choice, unknown_option
 from marvl_envs.registry import (
     BACKEND_CAMERA_KINDS,
     RENDER_QUALITIES,
@@ -116,7 +116,7 @@ class MarvlEnv(gym.Env):
         for key in reward_params:
             if key not in REWARD_PARAMS or key == "mode":
                 valid = [*sorted(set(REWARD_PARAMS) - {"mode"}), *_MAKE_OPTIONS]
-                raise unknown_choice("option", key, valid, "these are gym.make keyword arguments")
+                raise unknown_option("MarvlEnv.__init__", key, valid, "these are gym.make keyword arguments")
         self._init_kwargs = dict(
             task=task,
             camera=camera,

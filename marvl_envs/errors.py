@@ -18,6 +18,14 @@ class UnknownChoiceError(MarvlError):
     """An unknown task, camera, reward mode or option; the message lists the valid choices."""
 
 
+class UnknownOptionError(UnknownChoiceError, TypeError):
+    """An unknown ``gym.make`` keyword argument.
+
+    Also a TypeError, as Python's own unexpected-keyword error is: clients that pass optional
+    keywords and drop them on that TypeError (TorchRL's ``GymEnv`` does with ``frameskip``) then work.
+    """
+
+
 def closest_first(value: str, choices: Iterable[str]) -> list[str]:
     """Valid choices sorted with the closest matches to ``value`` first (then alphabetically)."""
     choices = sorted(set(choices))
@@ -27,9 +35,20 @@ def closest_first(value: str, choices: Iterable[str]) -> list[str]:
 
 def unknown_choice(what: str, value: object, choices: Iterable[str], hint: str = "") -> UnknownChoiceError:
     """Build the error for an unknown ``what`` (e.g. "camera"), listing valid choices closest first."""
+    return UnknownChoiceError(f"unknown {what} {value!r}; {_valid_choices(value, choices, hint)}")
+
+
+def unknown_option(owner: str, key: str, choices: Iterable[str], hint: str = "") -> UnknownOptionError:
+    """Build the error for an unknown keyword argument ``key`` of ``owner`` (e.g. "MarvlEnv.__init__").
+
+    The message starts as Python's own TypeError does, which is what clients match on.
+    """
+    return UnknownOptionError(
+        f"{owner}() got an unexpected keyword argument {key!r}; {_valid_choices(key, choices, hint)}"
+    )
+
+
+def _valid_choices(value: object, choices: Iterable[str], hint: str) -> str:
     ordered = closest_first(str(value), choices)
     shown = ", ".join(ordered[:12]) + (f", ... ({len(ordered)} in all)" if len(ordered) > 12 else "")
-    message = f"unknown {what} {value!r}; valid choices (closest first): {shown}"
-    if hint:
-        message += f". {hint}"
-    return UnknownChoiceError(message)
+    return f"valid choices (closest first): {shown}" + (f". {hint}" if hint else "")

@@ -13,10 +13,12 @@ terminated = truncated = False.
 
 from __future__ import annotations
 
+import copy
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
+from gymnasium.envs.registration import EnvSpec
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space, concatenate, create_empty_array
 
@@ -61,9 +63,22 @@ class MarvlVectorEnv(VectorEnv):
         self.observation_space = batch_space(self.single_observation_space, num_envs)
         self.action_space = batch_space(self.single_action_space, num_envs)
         self.render_mode = first.render_mode
-        self.spec = None
+        self._spec: EnvSpec | None = None
         self._autoreset = np.zeros(num_envs, dtype=bool)
         self._obs: Any = create_empty_array(self.single_observation_space, n=num_envs, fn=np.zeros)
+
+    @property
+    def spec(self) -> EnvSpec | None:
+        return self._spec
+
+    @spec.setter
+    def spec(self, spec: EnvSpec | None) -> None:
+        # gym.make_vec sets the vector env's spec after construction; give each sub-env the spec gym.make
+        # would have given it (the id, without the vector-only kwargs), so that get_attr("spec") names
+        # the id, as it does for Gymnasium's Sync/AsyncVectorEnv
+        self._spec = spec
+        for env in self.envs:
+            env.spec = None if spec is None else single_env_spec(spec)
 
     @property
     def encoder(self) -> Any:
@@ -123,9 +138,58 @@ class MarvlVectorEnv(VectorEnv):
     def render(self) -> Any:
         return tuple(env.render() for env in self.envs) if self.render_mode == "rgb_array" else None
 
+    # --- sub-env access, as Gymnasium's SyncVectorEnv has it (skrl's wrapper renders via call("render")) ------
+    def call(self, name: str, *args: Any, **kwargs: Any) -> tuple[Any, ...]:
+        """Call the sub-envs' method ``name`` with args and kwargs (or read the attribute, if not callable).
+
+        Returns:
+            The results, one per sub-env.
+        """
+        results = []
+        for env in self.envs:
+            function = env.get_wrapper_attr(name)
+            results.append(function(*args, **kwargs) if callable(function) else function)
+        return tuple(results)
+
+    def get_attr(self, name: str) -> tuple[Any, ...]:
+        """The sub-envs' attribute ``name``, one per sub-env (a method is called, as SyncVectorEnv does)."""
+        return self.call(name)
+
+    def set_attr(self, name: str, values: list[Any] | tuple[Any, ...] | Any) -> None:
+        """Set the sub-envs' attribute ``name``: to each value of a list/tuple of ``num_envs`` values, or all
+        to one value.
+
+        Raises:
+            ValueError: a list or tuple whose length is not ``num_envs``.
+        """
+        if not isinstance(values, (list, tuple)):
+            values = [values for _ in range(self.num_envs)]
+        if len(values) != self.num_envs:
+            raise ValueError(
+                "Values must be a list or tuple with length equal to the number of environments. "
+                f"Got `{len(values)}` values for {self.num_envs} environments."
+            )
+        for env, value in zip(self.envs, values, strict=True):
+            env.set_wrapper_attr(name, value)
+
     def close_extras(self, **kwargs: Any) -> None:
         for env in self.envs:
             env.close()
+
+
+_VECTOR_KWARGS = ("num_envs", "vectorization_mode", "vector_kwargs", "wrappers")
+
+
+def single_env_spec(spec: EnvSpec) -> EnvSpec:
+    """The spec of one sub-env of a vector env made by ``gym.make_vec`` with ``spec``."""
+    single = copy.deepcopy(spec)
+    kwargs = {k: v for k, v in spec.kwargs.items() if k not in _VECTOR_KWARGS}
+    # make_vec passes the id's episode length as a kwarg; gym.make keeps it in the spec instead
+    if kwargs.get("max_episode_steps") is not None:
+        single.max_episode_steps = int(kwargs.pop("max_episode_steps"))
+    kwargs.pop("max_episode_steps", None)
+    single.kwargs = kwargs
+    return single
 
 
 def make_vector_env(num_envs: int = 1, **kwargs: Any) -> MarvlVectorEnv:

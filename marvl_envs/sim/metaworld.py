@@ -76,6 +76,24 @@ def _preload_triton() -> None:
         importlib.import_module("triton._C.libtriton")
 
 
+def _match_gl_backend() -> None:
+    """Make mujoco's GL backend the headless one MUJOCO_GL names, if mujoco chose another.
+
+    mujoco fixes ``gl_context.GLContext`` from MUJOCO_GL when it is first imported. A client that
+    imports mujoco before marvl_envs (``import torchrl.envs`` does, probing for ``mujoco.mjx``) gets
+    GLFW, which needs a display, although marvl_envs has set MUJOCO_GL=egl since. ``mujoco.Renderer``
+    reads ``gl_context.GLContext`` when it is constructed, so pointing it at the named backend here
+    is enough. Any other MUJOCO_GL (glfw, glx, ...) was the user's choice and is left alone.
+    """
+    backend = os.environ.get("MUJOCO_GL", "").lower().strip()
+    if backend not in ("egl", "osmesa"):
+        return
+    gl_context: Any = mujoco.gl_context
+    current = getattr(gl_context, "GLContext", None)  # absent when mujoco was imported with MUJOCO_GL=disable
+    if getattr(current, "__module__", None) != f"mujoco.{backend}":
+        gl_context.GLContext = importlib.import_module(f"mujoco.{backend}").GLContext
+
+
 def metaworld_task_names() -> list[str]:
     return sorted(ALL_V3_ENVIRONMENTS)
 
@@ -170,12 +188,16 @@ class MetaWorldAdapter(SimAdapter):
         self.env.model.vis.global_.offwidth = max(self.env.model.vis.global_.offwidth, width)
         self.env.model.vis.global_.offheight = max(self.env.model.vis.global_.offheight, height)
         try:
+            _match_gl_backend()
             return mujoco.Renderer(self.env.model, height, width)
         except Exception as exc:  # pragma: no cover - depends on the machine's GL stack
+            backend = getattr(getattr(mujoco.gl_context, "GLContext", None), "__module__", None)
             raise RuntimeError(
-                f"MuJoCo could not create an offscreen renderer with MUJOCO_GL={os.environ.get('MUJOCO_GL')!r}: "
-                f"{exc}. On a headless machine install Mesa's EGL (apt-get install libegl1 libgl1-mesa-dri) "
-                "or set MUJOCO_GL=osmesa (apt-get install libosmesa6) before importing marvl_envs."
+                f"MuJoCo could not create an offscreen renderer with MUJOCO_GL={os.environ.get('MUJOCO_GL')!r} "
+                f"(GL backend in use: {backend}): {exc}. mujoco picks its GL backend from MUJOCO_GL when it is "
+                "first imported, so if mujoco was imported before marvl_envs set MUJOCO_GL, set MUJOCO_GL before "
+                "importing either. On a headless machine install Mesa's EGL (apt-get install libegl1 "
+                "libgl1-mesa-dri) or set MUJOCO_GL=osmesa (apt-get install libosmesa6) before importing marvl_envs."
             ) from exc
 
     def render(self, camera: CameraSpec | None = None) -> np.ndarray:
