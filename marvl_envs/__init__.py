@@ -21,7 +21,7 @@ if os.environ["MUJOCO_GL"] in ("egl", "osmesa"):
     os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
 
 from marvl_envs import catalog
-from marvl_envs.errors import MarvlError, RegistryError, UnknownChoiceError
+from marvl_envs.errors import MarvlError, RegistryError, UnknownChoiceError, UnknownOptionError
 
 __version__ = "0.1.0"
 
@@ -47,4 +47,12 @@ def __getattr__(name: str) -> Any:
     raise AttributeError(f"module 'marvl_envs' has no attribute {name!r}")
 
 
-__all__ = ["ENV_IDS", "MarvlError", "RegistryError", "UnknownChoiceError", "__version__", "register_file"]
+__all__ = [
+    "ENV_IDS",
+    "MarvlError",
+    "RegistryError",
+    "UnknownChoiceError",
+    "UnknownOptionError",
+    "__version__",
+    "register_file",
+]
