@@ -151,7 +151,7 @@ def _other(rng: np.random.Generator, options: list[int], exclude: int) -> int:
     return int(choices[int(rng.integers(len(choices)))])
 
 
-def _make_batch(data: MultiView, inputs: torch.Tensor, idx: tuple[np.ndarray, np.ndarray, np.ndarray]) -> Batch:
+def make_batch(data: MultiView, inputs: torch.Tensor, idx: tuple[np.ndarray, np.ndarray, np.ndarray]) -> Batch:
     a, p, q = (torch.as_tensor(i) for i in idx)
     scene, view, task = (torch.as_tensor(x) for x in (data.scene, data.view, data.task))
     to_float = lambda t: t.float().div_(255.0)  # noqa: E731
@@ -170,7 +170,7 @@ def lr_factor(step: int, total: int, warmup: int, lr: float, min_lr: float) -> f
     return (min_lr + (lr - min_lr) * 0.5 * (1 + math.cos(math.pi * min(1.0, t)))) / lr
 
 
-def _set_trainable(model: SceneViewModel, stage: int) -> None:
+def set_trainable(model: SceneViewModel, stage: int) -> None:
     model.requires_grad_(False)
     model.decoder.requires_grad_(True)
     if stage >= 2:
@@ -276,7 +276,7 @@ def finetune(
     bar = tqdm(total=config.total_epochs, initial=start_epoch, desc="finetune", unit="epoch", disable=not progress)
     for epoch in range(start_epoch, config.total_epochs):
         stage, _ = config.stage_of(epoch)
-        _set_trainable(model, stage)
+        set_trainable(model, stage)
         model.eval()
         model.decoder.train()
         lam = config.lambda_clip(epoch)
@@ -285,7 +285,7 @@ def finetune(
         batches = sampler.epoch(epoch, config.batch_size)
         optimizer.zero_grad(set_to_none=True)
         for b, idx in enumerate(batches):
-            batch = _make_batch(data, inputs, idx)
+            batch = make_batch(data, inputs, idx)
             with autocast:
                 losses = compute_losses(
                     model, batch, parts.texts, weights=config.weights, lambda_clip=lam, perceptual=perceptual,
