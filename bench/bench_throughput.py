@@ -73,7 +73,6 @@ def single_env(backbone: str, steps: int, precision: str) -> None:
 
 def vector_vs_hand(backbone: str, steps: int, num_envs: int, device: str) -> None:
     import gymnasium as gym
-    import torch
     from metaworld.env_dict import ALL_V3_ENVIRONMENTS
 
     import marvl_envs  # noqa: F401
@@ -98,23 +97,27 @@ def vector_vs_hand(backbone: str, steps: int, num_envs: int, device: str) -> Non
     hand = timed(hand_step, max(3, steps // 4))
     for e in raw:
         e.close()
-    precision = "bf16" if device == "cpu" or torch.cuda.is_available() else "fp32"
-    envs = gym.make_vec(
-        f"MARVL-{TASK}-v0",
-        num_envs=num_envs,
-        backbone=backbone,
-        precision=precision,
-        device=device,
-        calibration_steps=10,
-    )
-    envs.reset(seed=0)
-    actions = np.zeros((num_envs, 4), dtype=np.float32)
-    ours = timed(lambda: envs.step(actions), max(3, steps // 4))
-    envs.close()
+    # bf16 pays off only where the CPU has bf16 units (AMX / AVX512-BF16); measure both and report each
+    results = {}
+    for precision in ("fp32", "bf16"):
+        envs = gym.make_vec(
+            f"MARVL-{TASK}-v0",
+            num_envs=num_envs,
+            backbone=backbone,
+            precision=precision,
+            device=device,
+            calibration_steps=10,
+        )
+        envs.reset(seed=0)
+        actions = np.zeros((num_envs, 4), dtype=np.float32)
+        results[precision] = timed(lambda e=envs, a=actions: e.step(a), max(3, steps // 4))
+        envs.close()
+    best = min(results, key=results.__getitem__)
+    ours = ", ".join(f"{p} {num_envs / t:.2f}" for p, t in results.items())
     print(
-        f"2. {num_envs} envs on {device}: batched vector env ({precision}, render fast) "
-        f"{num_envs / ours:.2f} env-steps/s; by hand (default render, fp32 per env) "
-        f"{num_envs / hand:.2f} env-steps/s; ratio {hand / ours:.2f}x (goal >= 4x)"
+        f"2. {num_envs} envs on {device}: batched vector env (render fast) {ours} env-steps/s; by hand (default "
+        f"render, fp32 per env) {num_envs / hand:.2f} env-steps/s; "
+        f"ratio {hand / results[best]:.2f}x with {best} (goal >= 4x)"
     )
 
 
@@ -171,18 +174,23 @@ def main() -> None:
     parser.add_argument("--backbone", default="openclip:ViT-B-32@random")
     parser.add_argument("--steps", type=int, default=40)
     parser.add_argument("--num-envs", type=int, default=8)
+    parser.add_argument("--figures", default="1234", help="which figures to run, e.g. 2 or 34")
     args = parser.parse_args()
     import torch
 
     print(f"machine: {machine()}; backbone {args.backbone}")
-    single_env(args.backbone, args.steps, "fp32")
-    single_env(args.backbone, args.steps, "bf16")
-    vector_vs_hand(args.backbone, args.steps, args.num_envs, "cpu")
-    one, many = peak_rss(1, args.backbone), peak_rss(args.num_envs, args.backbone)
-    print(f"3. peak RSS: 1 env {one:.0f} MiB, {args.num_envs} envs {many:.0f} MiB (ratio {many / one:.2f})")
-    render_costs(args.steps)
-    encoder_costs(args.backbone, "cpu", args.steps)
-    if torch.cuda.is_available():
+    if "1" in args.figures:
+        single_env(args.backbone, args.steps, "fp32")
+        single_env(args.backbone, args.steps, "bf16")
+    if "2" in args.figures:
+        vector_vs_hand(args.backbone, args.steps, args.num_envs, "cpu")
+    if "3" in args.figures:
+        one, many = peak_rss(1, args.backbone), peak_rss(args.num_envs, args.backbone)
+        print(f"3. peak RSS: 1 env {one:.0f} MiB, {args.num_envs} envs {many:.0f} MiB (ratio {many / one:.2f})")
+    if "4" in args.figures:
+        render_costs(args.steps)
+        encoder_costs(args.backbone, "cpu", args.steps)
+    if torch.cuda.is_available() and "2" in args.figures:
         vector_vs_hand(args.backbone, args.steps, args.num_envs, "cuda")
         encoder_costs(args.backbone, "cuda", args.steps)
 
