@@ -37,6 +37,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("runs", type=Path)
     parser.add_argument("--out", type=Path, default=Path("success.png"))
+    parser.add_argument("--title", help="figure title (e.g. the budget)")
     args = parser.parse_args()
     groups: dict[str, dict[str, list[tuple[np.ndarray, np.ndarray]]]] = defaultdict(lambda: defaultdict(list))
     for csv_path in sorted(args.runs.glob("*/progress.csv")):
@@ -53,13 +54,15 @@ def main() -> None:
         for label, curves in sorted(by_reward.items()):
             grid = np.linspace(0, min(c[0][-1] for c in curves), 50)
             ys = np.stack([np.interp(grid, s, y) for s, y in curves])
-            ax.plot(grid, ys.mean(0), label=f"{label}, {len(curves)} seeds")
+            ax.plot(grid, ys.mean(0), label=f"{label}, {len(curves)} seed{'s' * (len(curves) > 1)}")
             ax.fill_between(grid, ys.min(0), ys.max(0), alpha=0.2)
         ax.set_title(env, fontsize=9)
         ax.set_xlabel("env steps")
         ax.set_ylabel("success rate")
         ax.set_ylim(-0.02, 1.02)
         ax.legend(fontsize=7)
+    if args.title:
+        fig.suptitle(args.title, fontsize=10)
     fig.tight_layout()
     fig.savefig(args.out, dpi=90)
     print(f"wrote {args.out}")

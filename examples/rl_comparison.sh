@@ -4,22 +4,25 @@
 #
 # The paper runs 1M steps with 10k random warm-up steps that double as CTS calibration. A CPU run here
 # renders + encodes every step, so the default budget is scaled down, warm-up and calibration with it:
-#   STEPS (default 12000) env steps per run, LEARNING_STARTS (default 2000) random steps before SAC updates,
-#   the CTS threshold from `marvl calibrate --steps LEARNING_STARTS` (random actions, like the warm-up).
-# Usage: STEPS=12000 SEEDS="0 1" bash examples/rl_comparison.sh     (OUT=runs, TASKS, MODES to override)
+#   STEPS (default 6000) env steps per run, LEARNING_STARTS (default 1000) random steps before SAC updates,
+#   the CTS threshold from `marvl calibrate --steps CALIBRATION_STEPS` (default 2000 random-action steps).
+# Usage: STEPS=6000 SEEDS="0 1" bash examples/rl_comparison.sh     (OUT=runs, TASKS, MODES to override)
 set -euo pipefail
 cd "$(dirname "$0")/.."
-STEPS=${STEPS:-12000}
-LEARNING_STARTS=${LEARNING_STARTS:-2000}
+STEPS=${STEPS:-6000}
+LEARNING_STARTS=${LEARNING_STARTS:-1000}
+CALIBRATION_STEPS=${CALIBRATION_STEPS:-2000}
 SEEDS=${SEEDS:-0 1}
 TASKS=${TASKS:-drawer-close button-press-topdown reach}
 MODES=${MODES:-marvl sparse dense}
 OUT=${OUT:-runs}
 PY=${PY:-.venv/bin/python}
 export OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}  # one core per run: SAC's small MLPs gain nothing from more
-for task in $TASKS; do
-  $PY -m marvl_envs.cli calibrate "MARVL-$task-v0" --backbone mini --steps "$LEARNING_STARTS"
-done
+if [[ " $MODES " == *" marvl "* && -z "${SKIP_CALIBRATION:-}" ]]; then  # SKIP_CALIBRATION=1: reuse the files
+  for task in $TASKS; do
+    $PY -m marvl_envs.cli calibrate "MARVL-$task-v0" --backbone mini --steps "$CALIBRATION_STEPS"
+  done
+fi
 for seed in $SEEDS; do
   for reward in $MODES; do
     for task in $TASKS; do
@@ -30,4 +33,5 @@ for seed in $SEEDS; do
     done
   done
 done
-$PY examples/plot_success.py "$OUT" --out docs/rl_success.png
+$PY examples/plot_success.py "$OUT" --out docs/rl_success.png --title \
+  "SB3 SAC (paper settings), $STEPS steps per run, $LEARNING_STARTS random warm-up steps, backbone mini, rho 0.05"
