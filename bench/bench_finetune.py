@@ -17,8 +17,8 @@ import torch
 
 from marvl_envs.finetune.collect import load_multiview
 from marvl_envs.finetune.losses import compute_losses, perceptual_loss
-from marvl_envs.finetune.towers import frames_to_input
 from marvl_envs.finetune.train import FinetuneConfig, TripletSampler, build_parts, make_batch, set_trainable
+from marvl_envs.mini.model import resize_uint8
 
 
 def main() -> None:
@@ -31,7 +31,7 @@ def main() -> None:
     config = FinetuneConfig(backbone=args.backbone)
     data = load_multiview(args.data)
     parts = build_parts(config, data, args.device)
-    inputs = frames_to_input(data.images, parts.info.input_size).mul(255).round_().to(torch.uint8).to(args.device)
+    inputs = resize_uint8(data.images, parts.info.input_size).to(args.device)
     batches = TripletSampler(data, 0).epoch(0, config.batch_size)
     perceptual = perceptual_loss(args.device, "ssim")
     optimizer = torch.optim.AdamW(parts.model.parameters(), lr=config.lr)

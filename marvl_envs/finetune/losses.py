@@ -154,9 +154,7 @@ class Batch:
     same_scene: torch.Tensor
     same_view: torch.Tensor
     scene: torch.Tensor  # (B,) scene ids of anchor / same_scene
-    other_scene: torch.Tensor  # (B,) scene ids of same_view
     view: torch.Tensor  # (B,) view ids of anchor / same_view
-    other_view: torch.Tensor  # (B,) view ids of same_scene
     task: torch.Tensor  # (B,) task index of anchor / same_scene
     other_task: torch.Tensor  # (B,) task index of same_view
 

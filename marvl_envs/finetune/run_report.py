@@ -28,7 +28,7 @@ def load_model(run_dir: str | Path, device: str = "cpu") -> tuple[SceneViewModel
     """(E_s + E_v + D with the run's weights, the towers' input size, the run's config)."""
     from safetensors.torch import load_file
 
-    from marvl_envs.encoders.finetuned import read_finetuned_dir
+    from marvl_envs.encoders.finetuned import WEIGHTS_FILE, read_finetuned_dir
 
     folder = Path(run_dir).expanduser().resolve()
     config = read_finetuned_dir(folder)
@@ -36,7 +36,7 @@ def load_model(run_dir: str | Path, device: str = "cpu") -> tuple[SceneViewModel
     scene, info = image_tower(base)
     view, _ = image_tower(base)
     model = SceneViewModel(scene, view, Decoder(DecoderConfig.from_json(config["decoder"])))
-    model.load_state_dict(load_file(str(folder / "model.safetensors")), strict=True)
+    model.load_state_dict(load_file(str(folder / WEIGHTS_FILE)), strict=True)
     return model.to(device).eval(), info.input_size, config
 
 

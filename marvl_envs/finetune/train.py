@@ -24,7 +24,7 @@ import logging
 import math
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -33,21 +33,22 @@ import torch
 
 from marvl_envs.encoders import get_encoder
 from marvl_envs.encoders.base import Encoder
+from marvl_envs.encoders.finetuned import CONFIG_FILE as CONFIG
+from marvl_envs.encoders.finetuned import FORMAT
+from marvl_envs.encoders.finetuned import WEIGHTS_FILE as WEIGHTS
 from marvl_envs.errors import MarvlError
 from marvl_envs.fileio import atomic_write
+from marvl_envs.mini.model import resize_uint8
 
 from .collect import MultiView, load_multiview
 from .losses import Batch, LossWeights, Perceptual, compute_losses, loss_items, perceptual_loss
 from .model import Decoder, DecoderConfig, SceneViewModel, count_parameters
-from .towers import TowerInfo, frames_to_input, image_tower
+from .towers import TowerInfo, image_tower
 
 log = logging.getLogger(__name__)
 
-FORMAT = "marvl-finetuned"
 VERSION = 1
 CHECKPOINT = "checkpoint.pt"
-WEIGHTS = "model.safetensors"
-CONFIG = "config.json"
 HISTORY = "history.json"
 
 
@@ -157,7 +158,7 @@ def make_batch(data: MultiView, inputs: torch.Tensor, idx: tuple[np.ndarray, np.
     to_float = lambda t: t.float().div_(255.0)  # noqa: E731
     return Batch(
         anchor=to_float(inputs[a]), same_scene=to_float(inputs[p]), same_view=to_float(inputs[q]),
-        scene=scene[a], other_scene=scene[q], view=view[a], other_view=view[p], task=task[a], other_task=task[q],
+        scene=scene[a], view=view[a], task=task[a], other_task=task[q],
     )  # fmt: skip
 
 
@@ -245,7 +246,7 @@ def finetune(
     parts = build_parts(config, data, dev)
     model = parts.model
     perceptual = perceptual_loss(dev, config.perceptual)
-    inputs = frames_to_input(data.images, parts.info.input_size).mul(255).round_().to(torch.uint8).to(dev)
+    inputs = resize_uint8(data.images, parts.info.input_size).to(dev)  # kept uint8; batches convert
     sampler = TripletSampler(data, config.seed)
     batches_per_epoch = math.ceil(len(sampler.anchors) / config.batch_size)
     steps_per_epoch = math.ceil(batches_per_epoch / config.grad_accumulation)
@@ -395,7 +396,3 @@ def _write_final(
     }  # fmt: skip
     atomic_write(out / CONFIG, json.dumps(config, indent=1).encode())  # last: its presence marks a finished run
     (out / CHECKPOINT).unlink(missing_ok=True)  # the resume state (optimiser moments) is not needed any more
-
-
-def with_epochs(config: FinetuneConfig, epochs: tuple[int, int, int]) -> FinetuneConfig:
-    return replace(config, epochs=epochs)
