@@ -68,17 +68,18 @@ class DecoderConfig:
         """The paper's layout, its channels scaled so the decoder is closest to 10% of ``encoder_params``."""
         start = 7 if image_size % 7 == 0 else 4
         blocks = max(1, round(math.log2(max(image_size / start, 2))))
-        best: DecoderConfig | None = None
-        for shift in range(0, 6):
-            channels = tuple(max(8, c >> shift) for c in PAPER_CHANNELS)
-            cfg = DecoderConfig(embed_dim, image_size, channels, start, blocks, hidden=max(32, 256 >> shift))
-            ratio = count_parameters(Decoder(cfg)) / max(1, encoder_params)
-            if best is None or abs(math.log(ratio / TARGET_RATIO)) < abs(
-                math.log(count_parameters(Decoder(best)) / max(1, encoder_params) / TARGET_RATIO)
-            ):
-                best = cfg
-        assert best is not None
-        return best
+        candidates = [
+            DecoderConfig(
+                embed_dim, image_size, tuple(max(8, c >> shift) for c in PAPER_CHANNELS), start, blocks,
+                hidden=max(32, 256 >> shift),
+            )
+            for shift in range(6)
+        ]  # fmt: skip
+
+        def distance(cfg: DecoderConfig) -> float:  # how far from 10%, on a log scale
+            return abs(math.log(count_parameters(Decoder(cfg)) / max(1, encoder_params) / TARGET_RATIO))
+
+        return min(candidates, key=distance)  # the first of equals, as the paper's widths come first
 
     def to_json(self) -> dict[str, Any]:
         d = asdict(self)
