@@ -140,7 +140,7 @@ class MarvlEnv(gym.Env):
         self.invalid_action = invalid_action
         self.sim_render_quality, self.observation_form = quality, observation
         self.mode: RewardMode = get_mode(reward or reg.reward.get("mode", "marvl"))  # before building a simulator
-        self.sim = make_adapter(self.task_spec, self.camera_spec, self.image_size, quality, observation)
+        self.sim = self._make_sim(quality, observation)
         self.observation_space = self.sim.observation_space
         self.action_space = self.sim.action_space
         declared = self.task_spec.max_episode_steps or suite.max_episode_steps
@@ -189,6 +189,11 @@ class MarvlEnv(gym.Env):
     @property
     def camera_name(self) -> str:
         return self.camera_spec.name
+
+    def _make_sim(self, quality: str, observation: str) -> SimAdapter:
+        # a hook: the worker-backed vector env (marvl_envs.vector_workers) returns a stand-in here whose
+        # simulator runs in a worker process, so the main process builds no simulator of its own
+        return make_adapter(self.task_spec, self.camera_spec, self.image_size, quality, observation)
 
     # --- gym API -----------------------------------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
