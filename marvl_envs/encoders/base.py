@@ -70,6 +70,9 @@ class Encoder(ABC):
     embed_dim: int
     device: str
     precision: str
+    # side of the square image the tower consumes (frames are resized to it); None: it takes any size.
+    # gym.make's image_size="auto" renders at this size.
+    input_size: int | None = None
 
     def __init__(
         self,

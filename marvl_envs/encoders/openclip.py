@@ -58,6 +58,8 @@ class OpenClipEncoder(Encoder):
         self.model = model.to(self.device).eval().requires_grad_(False)
         self.preprocess = preprocess
         self.tokenizer = tokenizer
+        side = getattr(getattr(model, "visual", None), "image_size", None)  # an int or (h, w) in open_clip
+        self.input_size = int(side[0] if isinstance(side, (tuple, list)) else side) if side else None
         self._dtype = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}[self.precision]
 
     def _autocast(self) -> Any:

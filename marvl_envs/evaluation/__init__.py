@@ -84,6 +84,7 @@ def evaluate_reward(
     calibration_seed: int = CALIBRATION_SEED,
     calibration_episode_steps: int | None = None,
     device: str | None = None,
+    image_size: int | None = None,
     figures: bool = True,
     progress: bool = True,
 ) -> dict[str, Any]:
@@ -96,6 +97,8 @@ def evaluate_reward(
         held_out_cameras: cameras reported apart as "held-out" (default: those the backbone's config lists).
         calibration_episode_steps: length of each random calibration episode (default: the env's episode
             length, as online calibration; shorter gives theta from more layouts).
+        image_size: render square frames of this side (default: the suite's, 224); the encoder resizes them
+            to its input, so this measures rendering at the input size vs rendering large and downsampling.
         figures: write the PNGs (eval.json is always written).
 
     Returns the dict written to ``out_dir/eval.json``.
@@ -150,6 +153,7 @@ def evaluate_reward(
                     list(switch_cameras) if switch_cameras else list(reg.task_cameras(task)),
                     bar.update,
                     calibration_episode_steps,
+                    image_size,
                 )
             outer.update()
     all_cameras = list(dict.fromkeys(c for cams in task_cameras.values() for c in cams))
@@ -168,6 +172,7 @@ def evaluate_reward(
         "calibration_seed": calibration_seed,
         "calibration_episode_steps": calibration_episode_steps,
         "random_steps": random_steps,
+        "image_size": image_size,
         "switch_every": switch_every,
         "definitions": _definitions(),
         "versions": versions(),

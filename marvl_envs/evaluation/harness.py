@@ -75,12 +75,13 @@ def evaluate_task(
     switch_cameras: Sequence[str],
     on_step: Callable[[], None],
     calibration_episode_steps: int | None = None,
+    image_size: int | None = None,
 ) -> dict[str, Any]:
     """Every metric of one task over ``cameras`` x ``seeds``; also the first seed's curves (``traces``)."""
     from marvl_envs.env import MarvlEnv
 
     reg = catalog.registry()
-    env = MarvlEnv(task, reward="sparse")
+    env = MarvlEnv(task, reward="sparse", image_size=None if image_size is None else (image_size, image_size))
     try:
         specs = {c: reg.camera(task, c) for c in cameras}
         every_cam = {c: reg.camera(task, c) for c in dict.fromkeys([*cameras, *switch_cameras])}

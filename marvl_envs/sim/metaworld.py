@@ -8,7 +8,9 @@ Facts about metaworld 3.1.1 this adapter exists to handle:
   every adapter owns a ``mujoco.Renderer`` of its own.
 - The corner cameras render rotated by 180 degrees (declared as ``rotate`` in the registry).
 - Its reset observation is computed before ``mj_forward``, so it shows the previous layout.
-- The goal is hidden (zeros) by default; we make it observable, as the paper's setting does.
+- The goal is hidden (zeros) by default. The backend runs goal-observable (its scripted experts read
+  the goal from obs[-3:]); ``goal_observation="hidden"`` zeroes those three entries in what the agent
+  sees, as Meta-World's hidden-goal benchmark (and the paper's FuRL protocol) does.
 """
 
 from __future__ import annotations
@@ -35,6 +37,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # headless; must be set before mujoco
 
 import mujoco
 from metaworld.env_dict import ALL_V3_ENVIRONMENTS
+
+GOAL_OBSERVATIONS = ("hidden", "visible")
 
 # render quality -> (MSAA samples off, shadows off, reflections off); see README "Render quality"
 RENDER_SETTINGS = {
@@ -106,8 +110,12 @@ class MetaWorldAdapter(SimAdapter):
         camera: CameraSpec,
         image_size: tuple[int, int],
         render_quality: str = "fast",
+        goal_observation: str = "hidden",
     ) -> None:
         super().__init__(task, suite, camera, image_size)
+        if goal_observation not in GOAL_OBSERVATIONS:
+            raise unknown_choice("goal_observation", goal_observation, GOAL_OBSERVATIONS)
+        self.goal_observation = goal_observation
         if task.backend_task not in ALL_V3_ENVIRONMENTS:
             raise unknown_choice("Meta-World task", task.backend_task, ALL_V3_ENVIRONMENTS, "check backend_task")
         self.env: Any = ALL_V3_ENVIRONMENTS[task.backend_task]()
@@ -115,9 +123,9 @@ class MetaWorldAdapter(SimAdapter):
         self.env._freeze_rand_vec = False
         self.env._set_task_called = True
         self.env.seeded_rand_vec = True
-        # Goal observable, as in Meta-World's MT1/"goal_observable" benchmark and the paper's FuRL code:
-        # the scripted experts read the goal from obs[-3:], and with it hidden (zeros, then clipped to a
-        # zero-width box) push, reach, assembly, sweep, ... never succeed.
+        # The backend runs goal-observable: the scripted experts read the goal from obs[-3:], and with it
+        # hidden (zeros, then clipped to a zero-width box) push, reach, assembly, sweep, ... never succeed.
+        # What the agent sees is masked in _agent_obs instead (goal_observation="hidden").
         self.env._partially_observable = False
         self.env.__dict__.pop("sawyer_observation_space", None)  # cached with the hidden-goal bounds
         self.max_episode_steps = int(self.env.max_path_length)
@@ -154,14 +162,20 @@ class MetaWorldAdapter(SimAdapter):
         self._obs = self._init_obs = np.asarray(obs, dtype=np.float64)
         self._info = {"success": 0.0, "near_object": 0.0, "grasp_success": 0.0, "unscaled_reward": 0.0}
         self._steps = 0
-        return self._obs.astype(np.float32), dict(self._info)
+        return self._agent_obs(), dict(self._info)
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, dict[str, Any]]:
         obs, reward, _, _, info = self.env.step(np.asarray(action, dtype=np.float64))
         self._obs = np.asarray(obs, dtype=np.float64)
         self._info = dict(info, dense_reward=float(reward))
         self._steps += 1
-        return self._obs.astype(np.float32), self._info
+        return self._agent_obs(), self._info
+
+    def _agent_obs(self) -> np.ndarray:
+        obs = self._obs.astype(np.float32)
+        if self.goal_observation == "hidden":
+            obs[-3:] = 0.0  # the goal position, as Meta-World's partially observable mode zeroes it
+        return obs
 
     def is_success(self, info: dict[str, Any]) -> bool:
         return bool(info.get("success", 0.0) > 0.5)
