@@ -10,10 +10,12 @@ SB3's own ``make_vec_env("MARVL-drawer-open-v0", n_envs=4)`` works too (one enco
 sub-env per step); this one batches the forward and shares one CTS threshold, as ``gym.make_vec`` does.
 SB3 semantics: a finished sub-env is reset in the same step, its last observation is in
 ``info["terminal_observation"]`` and ``info["TimeLimit.truncated"]`` marks truncation.
+``num_workers=W`` simulates and renders in W worker processes (see ``marvl_envs.vector_workers``).
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from copy import deepcopy
 from typing import Any
 
@@ -31,11 +33,17 @@ class MarvlBatchedVecEnv(DummyVecEnv):
     envs: list[MarvlEnv]  # type: ignore[assignment]
 
     def __init__(self, n_envs: int, **env_kwargs: Any) -> None:
-        super().__init__([lambda: MarvlEnv(**env_kwargs) for _ in range(n_envs)])
+        super().__init__(self._env_makers(n_envs, env_kwargs))
         share_calibrator(self.envs)
 
+    def _env_makers(self, n_envs: int, env_kwargs: dict[str, Any]) -> list[Callable[[], Any]]:
+        return [lambda: MarvlEnv(**env_kwargs) for _ in range(n_envs)]
+
+    def _step_simulations(self) -> list[dict[str, Any]]:
+        return [env.step_simulation(action) for env, action in zip(self.envs, self.actions, strict=True)]
+
     def step_wait(self) -> Any:
-        partials = [env.step_simulation(action) for env, action in zip(self.envs, self.actions, strict=True)]
+        partials = self._step_simulations()
         model = self.envs[0].reward_model
         embeddings = model.encode([p["frame"] for p in partials]) if model is not None else [None] * self.num_envs
         for i, (env, partial) in enumerate(zip(self.envs, partials, strict=True)):
@@ -49,10 +57,48 @@ class MarvlBatchedVecEnv(DummyVecEnv):
         return self._obs_from_buf(), np.copy(self.buf_rews), np.copy(self.buf_dones), deepcopy(self.buf_infos)
 
 
+class MarvlWorkerVecEnv(MarvlBatchedVecEnv):
+    """:class:`MarvlBatchedVecEnv` whose sub-envs simulate and render in ``num_workers`` worker processes."""
+
+    def __init__(self, n_envs: int, num_workers: int, **env_kwargs: Any) -> None:
+        from marvl_envs.vector_workers import WorkerPool
+
+        self.pool = WorkerPool(n_envs, num_workers)
+        try:
+            super().__init__(n_envs, **env_kwargs)
+        except BaseException:
+            self.pool.close()
+            raise
+
+    def _env_makers(self, n_envs: int, env_kwargs: dict[str, Any]) -> list[Callable[[], Any]]:
+        from functools import partial
+
+        from marvl_envs.vector_workers import WorkerSubEnv
+
+        return [partial(WorkerSubEnv, self.pool, slot, **env_kwargs) for slot in range(n_envs)]
+
+    def _step_simulations(self) -> list[dict[str, Any]]:
+        from marvl_envs.vector_workers import step_simulations
+
+        partials = step_simulations(self.envs, self.pool, dict(enumerate(self.actions)))  # type: ignore[arg-type]
+        return [partials[i] for i in range(self.num_envs)]
+
+    def close(self) -> None:
+        super().close()
+        self.pool.close()
+
+
 def make_sb3_vec_env(
-    env_id: str, n_envs: int = 1, seed: int | None = None, monitor: bool = True, **env_kwargs: Any
+    env_id: str,
+    n_envs: int = 1,
+    seed: int | None = None,
+    monitor: bool = True,
+    num_workers: int = 0,
+    **env_kwargs: Any,
 ) -> VecEnv:
     """An SB3 VecEnv for a MARVL id; ``env_kwargs`` are the options of ``gym.make``.
+
+    ``num_workers=0``: all sub-envs in this process; ``W >= 1``: their simulators in W worker processes.
 
     With ``monitor=True`` it is wrapped in ``VecMonitor`` so SB3 logs episode return, length and
     success rate (from ``info["is_success"]``).
@@ -65,7 +111,11 @@ def make_sb3_vec_env(
 
         raise unknown_choice("env id", env_id, catalog.env_ids())
     kwargs = {"task": task, "camera": camera, **env_kwargs}
-    venv: VecEnv = MarvlBatchedVecEnv(n_envs, **kwargs)
+    if num_workers < 0:
+        raise ValueError(f"num_workers must be >= 0, got {num_workers}")
+    venv: VecEnv = (
+        MarvlWorkerVecEnv(n_envs, num_workers, **kwargs) if num_workers else MarvlBatchedVecEnv(n_envs, **kwargs)
+    )
     if seed is not None:
         venv.seed(seed)
     if monitor:

@@ -9,11 +9,15 @@ sub-envs hold one model, and all sub-envs share one CTS calibrator (one threshol
 Autoreset follows Gymnasium 1.x's default, ``AutoresetMode.NEXT_STEP``: the step after a sub-env's
 episode ends resets that sub-env and returns its first observation, with reward 0 and
 terminated = truncated = False.
+
+``num_workers=W`` (W >= 1) moves the simulators into W render worker processes
+(``marvl_envs.vector_workers``); the encoder, rewards and infos stay here and are the same.
 """
 
 from __future__ import annotations
 
 import copy
+import time
 from typing import Any
 
 import gymnasium as gym
@@ -51,7 +55,7 @@ class MarvlVectorEnv(VectorEnv):
     def __init__(self, num_envs: int, max_episode_steps: int | None = None, **env_kwargs: Any) -> None:
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
-        self.envs = [MarvlEnv(**env_kwargs) for _ in range(num_envs)]
+        self.envs = self._make_envs(num_envs, env_kwargs)
         first = self.envs[0]
         if max_episode_steps is not None:
             for env in self.envs:
@@ -66,6 +70,26 @@ class MarvlVectorEnv(VectorEnv):
         self._spec: EnvSpec | None = None
         self._autoreset = np.zeros(num_envs, dtype=bool)
         self._obs: Any = create_empty_array(self.single_observation_space, n=num_envs, fn=np.zeros)
+        # seconds spent per stage of step() so far (bench/bench_vector_workers.py prints the split)
+        self.stage_seconds: dict[str, float] = {}
+
+    def _make_envs(self, num_envs: int, env_kwargs: dict[str, Any]) -> list[MarvlEnv]:
+        return [MarvlEnv(**env_kwargs) for _ in range(num_envs)]
+
+    def _step_simulations(self, actions: dict[int, Any]) -> dict[int, dict[str, Any]]:
+        """``step_simulation`` of the given sub-envs (index -> action); the workers' env does it in parallel."""
+        start = time.perf_counter()
+        partials = {i: self.envs[i].step_simulation(action) for i, action in actions.items()}
+        self._add_seconds("simulate", time.perf_counter() - start)
+        return partials
+
+    def _add_seconds(self, stage: str, seconds: float) -> None:
+        self.stage_seconds[stage] = self.stage_seconds.get(stage, 0.0) + seconds
+
+    @property
+    def stage_split(self) -> dict[str, float]:
+        """Seconds per stage of step() so far (reset, simulate, encode, reward)."""
+        return dict(self.stage_seconds)
 
     @property
     def spec(self) -> EnvSpec | None:
@@ -113,18 +137,23 @@ class MarvlVectorEnv(VectorEnv):
         truncated = np.zeros(self.num_envs, dtype=bool)
         observations: list[Any] = [None] * self.num_envs
         infos: dict[str, Any] = {}
-        partials: dict[int, dict[str, Any]] = {}
-        for i, (env, action) in enumerate(zip(self.envs, actions, strict=True)):
-            if self._autoreset[i]:
-                observations[i], info = env.reset()
-                infos = self._add_info(infos, info, i)
-            else:
-                partials[i] = env.step_simulation(action)
+        start = time.perf_counter()
+        # resets first, then the other sub-envs' simulation: neither touches another sub-env's state,
+        # so this is the order a one-by-one loop would give, and the simulations can run in parallel
+        for i in map(int, np.flatnonzero(self._autoreset)):
+            observations[i], info = self.envs[i].reset()
+            infos = self._add_info(infos, info, i)
+        self._add_seconds("reset", time.perf_counter() - start)
+        partials = self._step_simulations({i: a for i, a in enumerate(actions) if not self._autoreset[i]})
+        start = time.perf_counter()
         embeddings = self._encode([p["frame"] for p in partials.values()]) if self.encoder is not None else None
+        encoded = time.perf_counter()
+        self._add_seconds("encode", encoded - start)
         for j, (i, partial) in enumerate(partials.items()):
             emb = None if embeddings is None else embeddings[j]
             observations[i], rewards[i], terminated[i], truncated[i], info = self.envs[i].finish_step(partial, emb)
             infos = self._add_info(infos, info, i)
+        self._add_seconds("reward", time.perf_counter() - encoded)
         self._autoreset = terminated | truncated
         self._obs = concatenate(self.single_observation_space, observations, self._obs)
         obs = self._obs.copy() if isinstance(self._obs, np.ndarray) else self._obs
@@ -177,7 +206,7 @@ class MarvlVectorEnv(VectorEnv):
             env.close()
 
 
-_VECTOR_KWARGS = ("num_envs", "vectorization_mode", "vector_kwargs", "wrappers")
+_VECTOR_KWARGS = ("num_envs", "num_workers", "vectorization_mode", "vector_kwargs", "wrappers")
 
 
 def single_env_spec(spec: EnvSpec) -> EnvSpec:
@@ -192,6 +221,54 @@ def single_env_spec(spec: EnvSpec) -> EnvSpec:
     return single
 
 
-def make_vector_env(num_envs: int = 1, **kwargs: Any) -> MarvlVectorEnv:
-    """``vector_entry_point`` of every MARVL id (gymnasium passes the id's kwargs + the user's)."""
-    return MarvlVectorEnv(num_envs=num_envs, **kwargs)
+class MarvlWorkerVectorEnv(MarvlVectorEnv):
+    """:class:`MarvlVectorEnv` whose sub-envs simulate and render in ``num_workers`` worker processes.
+
+    Same observations, rewards and infos as ``num_workers=0`` for the same seeds; one encoder, here.
+    Close it (or use it as a context manager) to stop the workers; they also exit with this process.
+    """
+
+    def __init__(
+        self, num_envs: int, num_workers: int, max_episode_steps: int | None = None, **env_kwargs: Any
+    ) -> None:
+        from marvl_envs.vector_workers import WorkerPool
+
+        if num_envs < 1:
+            raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+        self.pool = WorkerPool(num_envs, num_workers)
+        try:
+            super().__init__(num_envs, max_episode_steps=max_episode_steps, **env_kwargs)
+        except BaseException:
+            self.pool.close()
+            raise
+
+    def _make_envs(self, num_envs: int, env_kwargs: dict[str, Any]) -> list[MarvlEnv]:
+        from marvl_envs.vector_workers import make_worker_envs
+
+        return list(make_worker_envs(self.pool, env_kwargs))
+
+    def _step_simulations(self, actions: dict[int, Any]) -> dict[int, dict[str, Any]]:
+        from marvl_envs.vector_workers import step_simulations
+
+        return step_simulations(self.envs, self.pool, actions)  # type: ignore[arg-type]
+
+    @property
+    def stage_split(self) -> dict[str, float]:
+        """Seconds per stage so far: the workers' sim, render and transfer, and this process's stages."""
+        return {**self.pool.seconds, **self.stage_seconds}
+
+    def close_extras(self, **kwargs: Any) -> None:
+        super().close_extras(**kwargs)
+        self.pool.close()
+
+
+def make_vector_env(num_envs: int = 1, num_workers: int = 0, **kwargs: Any) -> MarvlVectorEnv:
+    """``vector_entry_point`` of every MARVL id (gymnasium passes the id's kwargs + the user's).
+
+    ``num_workers=0``: all sub-envs in this process; ``W >= 1``: W render worker processes.
+    """
+    if num_workers < 0:
+        raise ValueError(f"num_workers must be >= 0, got {num_workers}")
+    if num_workers == 0:
+        return MarvlVectorEnv(num_envs=num_envs, **kwargs)
+    return MarvlWorkerVectorEnv(num_envs=num_envs, num_workers=num_workers, **kwargs)
