@@ -36,6 +36,7 @@ BACKENDS = ("metaworld", "panda")
 CAMERA_KINDS = ("named", "pose", "orbit")
 GOAL_MODES = ("fixed", "episode")
 RENDER_QUALITIES = ("full", "no-msaa", "fast")
+PYBULLET_RENDERERS = ("tiny", "egl")  # README "Render quality"
 BACKEND_CAMERA_KINDS = {"metaworld": ("named", "pose"), "panda": ("orbit",)}
 BACKEND_MAX_STEPS = {"metaworld": 500}
 # reward parameters a registry (and make()) may set; value = expected type
@@ -99,6 +100,7 @@ class SuiteSpec:
     render_quality: str
     baseline: str
     max_episode_steps: int | None = None  # None: the backend's own episode length
+    pybullet_renderer: str = "tiny"  # PyBullet suites: tiny | egl
     source: str = ""
 
 
@@ -329,6 +331,7 @@ def _parse_suite(name: str, entry: Mapping[str, Any], where: str) -> SuiteSpec:
         "render_quality": str,
         "baseline": str,
         "max_episode_steps": int,
+        "pybullet_renderer": str,
     }
     _check_keys(entry, allowed, where, entry_name, required=("backend", "default_camera"))
     size = _vector(entry.get("image_size", [224, 224]), 2, where, f"{entry_name}.image_size")
@@ -344,6 +347,9 @@ def _parse_suite(name: str, entry: Mapping[str, Any], where: str) -> SuiteSpec:
         ),
         baseline=entry.get("baseline", "robot arm"),
         max_episode_steps=_positive_int(entry, "max_episode_steps", where, entry_name),
+        pybullet_renderer=_choice(
+            entry.get("pybullet_renderer", "tiny"), PYBULLET_RENDERERS, where, f"{entry_name}.pybullet_renderer"
+        ),
         source=where,
     )
 

@@ -1,20 +1,36 @@
-"""Panda-Gym (PyBullet) adapter: Tiny renderer (headless), flat or dict observations, orbit cameras.
+"""Panda-Gym (PyBullet) adapter: headless rendering (Tiny or EGL), flat or dict observations, orbit cameras.
 
 Observations are a flat float32 Box ``[observation, desired_goal]`` by default (what state-based
 agents take; a VLM reward cannot be relabelled by HER anyway), or the backend's own Dict form
 with ``observation="dict"``.
+
+Renderers (``renderer``; README "Render quality" has the measurements):
+
+- ``tiny`` (default): PyBullet's CPU rasteriser. The shipped goal images and the ``mini`` backbone's
+  training frames are Tiny pictures.
+- ``egl``: PyBullet's ``eglRenderer`` plugin, OpenGL through EGL (Mesa llvmpipe on a CPU machine, the GPU
+  where there is one). Not the same picture: shadows, specular light, a blue-grey sky instead of white and a
+  translucent target. Its GL renderer keeps shader state in process globals, so a second live EGL simulator
+  in one process blanks both: one is allowed per process (use worker processes for more).
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import importlib.util
+import logging
+import os
+import sys
+import tempfile
+import threading
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from typing import Any
 
 import numpy as np
 from gymnasium import spaces
 
-from marvl_envs.errors import unknown_choice
-from marvl_envs.registry import CameraSpec, SuiteSpec, TaskSpec
+from marvl_envs.errors import MarvlError, unknown_choice
+from marvl_envs.registry import PYBULLET_RENDERERS, CameraSpec, SuiteSpec, TaskSpec
 from marvl_envs.sim.base import SimAdapter, rotate_upright
 from marvl_envs.sim.panda_oracles import (
     PANDA_GYM_IDS,
@@ -25,6 +41,85 @@ from marvl_envs.sim.panda_oracles import (
 )
 
 OBSERVATION_FORMS = ("flat", "dict")
+log = logging.getLogger(__name__)
+
+_make_lock = threading.Lock()  # the BulletClient swap below is process-global while an env is built
+_egl_owner: list[object] = []  # the adapter holding this process's one eglRenderer simulator, if any
+
+
+@contextmanager
+def _captured_fds() -> Iterator[list[str]]:
+    """Send fd 1 and 2 to a temporary file for the block; the yielded list then holds what was printed.
+
+    PyBullet's C code prints straight to the process's stdout (``argv[0]=--background_color_red=...`` on
+    every connect, the EGL plugin's GL banner), past ``sys.stdout``: only an fd-level redirect silences it.
+    Kept rather than sent to /dev/null so a failed plugin load can say what PyBullet printed.
+    """
+    import ctypes
+
+    printed: list[str] = []
+    libc = ctypes.CDLL(None)
+    for stream in (sys.stdout, sys.stderr):
+        stream.flush()
+    with tempfile.TemporaryFile() as sink:
+        saved = [os.dup(1), os.dup(2)]
+        try:
+            os.dup2(sink.fileno(), 1)
+            os.dup2(sink.fileno(), 2)
+            yield printed
+        finally:
+            libc.fflush(None)  # C stdio buffers a piped stdout: flush it into the file, not after the restore
+            os.dup2(saved[0], 1)
+            os.dup2(saved[1], 2)
+            for fd in saved:
+                os.close(fd)
+            sink.seek(0)
+            printed.append(sink.read().decode(errors="replace").strip())
+
+
+def _build_env(make: Callable[[], Any], egl: bool) -> tuple[Any, str]:
+    """``make()`` with PyBullet's connect silenced and, for ``egl``, the plugin loaded on the new client.
+
+    The plugin must be loaded before panda-gym loads the robot and the scene: it builds its GL meshes when
+    a body is created, so loaded afterwards it renders an empty sky. panda-gym connects and loads the
+    bodies in one constructor, so its BulletClient is swapped for one that does both at connect time.
+    Returns the env and the renderer in effect (``tiny`` when the plugin could not load).
+    """
+    import panda_gym.pybullet as pg_pybullet
+    import pybullet_utils.bullet_client as bullet_client
+
+    outcome: dict[str, Any] = {}
+    plugin = importlib.util.find_spec("eglRenderer") if egl else None
+
+    class QuietClient(bullet_client.BulletClient):
+        def __init__(self, *args: Any, **kwargs: Any) -> None:
+            with _captured_fds() as printed:
+                super().__init__(*args, **kwargs)
+                if plugin is not None and plugin.origin:
+                    outcome["plugin"] = self.loadPlugin(plugin.origin, "_eglRendererPlugin")
+            outcome["printed"] = "".join(printed)
+
+    class Namespace:  # what panda_gym.pybullet reads as ``bc``
+        BulletClient = QuietClient
+
+    with _make_lock:
+        saved, pg_pybullet.bc = pg_pybullet.bc, Namespace  # type: ignore[assignment]
+        try:
+            env = make()
+        finally:
+            pg_pybullet.bc = saved
+    if not egl:
+        return env, "tiny"
+    if outcome.get("plugin", -1) >= 0:
+        return env, "egl"
+    why = "the eglRenderer module is not installed with pybullet" if plugin is None else "loadPlugin failed"
+    printed = outcome.get("printed", "")
+    log.warning(
+        "pybullet_renderer='egl': %s; rendering with Tiny instead (same scene, Tiny's picture)%s",
+        why,
+        f". PyBullet printed: {printed[-800:]}" if printed else "",
+    )
+    return env, "tiny"
 
 
 class PandaAdapter(SimAdapter):
@@ -35,9 +130,15 @@ class PandaAdapter(SimAdapter):
         camera: CameraSpec,
         image_size: tuple[int, int],
         observation: str = "flat",
+        renderer: str | None = None,
     ) -> None:
         super().__init__(task, suite, camera, image_size)
-        import gymnasium as gym
+        renderer = renderer or suite.pybullet_renderer
+        if renderer not in PYBULLET_RENDERERS:
+            raise unknown_choice("pybullet_renderer", renderer, PYBULLET_RENDERERS)
+        with _captured_fds():  # pybullet prints its build time on import
+            import gymnasium as gym
+            import pybullet  # noqa: F401
 
         by_gym_id = {gym_id: name for name, gym_id in PANDA_GYM_IDS.items()}
         if task.backend_task not in by_gym_id:
@@ -45,14 +146,8 @@ class PandaAdapter(SimAdapter):
         if observation not in OBSERVATION_FORMS:
             raise unknown_choice("observation form", observation, OBSERVATION_FORMS)
         self.panda_task = by_gym_id[task.backend_task]
-        height, width = image_size
-        # Tiny is PyBullet's CPU renderer: works with no display and no GL. make_panda_env also repairs
-        # flip (its texture is missing from the panda-gym 3.0.7 wheel; its goal ignores reset(seed=)).
-        self._make_env = lambda: (
-            make_panda_env(
-                self.panda_task, render_mode="rgb_array", renderer="Tiny", render_width=width, render_height=height
-            ).unwrapped
-        )
+        self.requested_renderer = renderer
+        self.renderer = renderer  # the one in effect: "tiny" when the EGL plugin could not load
         self.env: Any = self._make_env()  # panda_gym's RobotTaskEnv
         self.max_episode_steps = int(gym.spec(task.backend_task).max_episode_steps or 50)
         self.max_rollout_steps = 4 * self.max_episode_steps  # the unwrapped env has no time limit
@@ -73,6 +168,41 @@ class PandaAdapter(SimAdapter):
         self._steps = 0
         self._dirty = False  # stepped or reset since the simulator was built
 
+    def _make_env(self) -> Any:
+        height, width = self.image_size
+        egl = self.requested_renderer == "egl"
+        if egl and _egl_owner and _egl_owner[0] is not self:
+            raise MarvlError(
+                "pybullet_renderer='egl': this process already has a live EGL Panda simulator, and PyBullet's "
+                "eglRenderer keeps its GL state in process globals (a second one blanks both frames). Close the "
+                "other env first, use pybullet_renderer='tiny' here, or give each EGL env its own worker process"
+            )
+        # panda-gym's "Tiny" is its DIRECT (headless) connection; it renders with ER_BULLET_HARDWARE_OPENGL,
+        # which a DIRECT client draws with Tiny unless the eglRenderer plugin is loaded on it. make_panda_env
+        # also repairs flip (its texture is missing from the panda-gym 3.0.7 wheel; its goal ignores reset(seed=)).
+        env, self.renderer = _build_env(
+            lambda: (
+                make_panda_env(
+                    self.panda_task, render_mode="rgb_array", renderer="Tiny", render_width=width, render_height=height
+                ).unwrapped
+            ),
+            egl,
+        )
+        if self.renderer == "egl":
+            _egl_owner[:] = [self]
+            # the plugin draws its first two frames of a new simulator without shadows (its shadow map is not
+            # ready yet); render them here so every frame the env returns is the settled picture
+            with _captured_fds():  # (the first frames also print the GL vendor)
+                for _ in range(2):
+                    env.sim.render(width=16, height=16)
+        return env
+
+    def _release(self) -> None:
+        with _captured_fds():  # the EGL plugin prints "Destroy EGL OpenGL window." on disconnect
+            self.env.close()
+        if _egl_owner and _egl_owner[0] is self:
+            _egl_owner.clear()
+
     def _format(self, obs: dict[str, np.ndarray]) -> Any:
         if self.observation == "flat":
             return np.concatenate([obs["observation"], obs["desired_goal"]]).astype(np.float32)
@@ -83,7 +213,7 @@ class PandaAdapter(SimAdapter):
             # PyBullet keeps solver/contact caches across panda-gym's resets (neither zeroing velocities
             # nor restoreState clears them), so an episode after another one drifts ~5e-4 from a fresh
             # env's. An explicitly seeded reset rebuilds the simulator to be exactly reproducible.
-            self.env.close()
+            self._release()
             self.env = self._make_env()
         self._dirty = True
         obs, info = self.env.reset(seed=None if seed is None else int(seed))
@@ -156,4 +286,4 @@ class PandaAdapter(SimAdapter):
         return f"panda-gym {version('panda-gym')}, pybullet {version('pybullet')}"
 
     def close(self) -> None:
-        self.env.close()
+        self._release()
