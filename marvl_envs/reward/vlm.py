@@ -113,6 +113,9 @@ class VlmReward:
             "render_quality": self.env.sim_render_quality,
             "goal_mode": self.goal_mode,
         }
+        renderer = getattr(self.env.sim, "renderer", "tiny")  # PyBullet's renderer: EGL is another picture
+        if renderer != "tiny":  # keyed only when not Tiny, so files made before the choice existed stay valid
+            params["pybullet_renderer"] = renderer
         if self.fixed_goals is not None:
             params["goal_images"] = _digest([image_sha256(g) for g in self.fixed_goals.stages])
         return CalibrationKey(task.name, camera.name, self.backbone, self.mode.name, params)
