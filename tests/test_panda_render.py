@@ -145,3 +145,16 @@ def test_gym_make_of_a_panda_id_prints_no_argv_lines(capfd):
     env.close()
     out, err = capfd.readouterr()
     assert "argv[" not in out + err, out + err
+
+
+def test_an_egl_env_dropped_without_close_frees_the_slot():
+    first = adapter("panda-push", "egl")
+    first.reset(0, fresh=True)
+    frame = first.render()
+    del first  # never closed
+    again = adapter("panda-push", "egl")
+    try:
+        again.reset(0, fresh=True)
+        assert np.array_equal(again.render(), frame)
+    finally:
+        again.close()

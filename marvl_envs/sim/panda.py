@@ -16,12 +16,14 @@ Renderers (``renderer``; README "Render quality" has the measurements):
 
 from __future__ import annotations
 
+import gc
 import importlib.util
 import logging
 import os
 import sys
 import tempfile
 import threading
+import weakref
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from typing import Any
@@ -44,7 +46,13 @@ OBSERVATION_FORMS = ("flat", "dict")
 log = logging.getLogger(__name__)
 
 _make_lock = threading.Lock()  # the BulletClient swap below is process-global while an env is built
-_egl_owner: list[object] = []  # the adapter holding this process's one eglRenderer simulator, if any
+# the adapter holding this process's one eglRenderer simulator, if any; weak, so an env dropped without
+# close() frees the slot once collected (its BulletClient disconnects when it goes)
+_egl_owner: list[weakref.ref[Any]] = []
+
+
+def _egl_holder() -> Any:
+    return _egl_owner[0]() if _egl_owner else None
 
 
 @contextmanager
@@ -171,7 +179,9 @@ class PandaAdapter(SimAdapter):
     def _make_env(self) -> Any:
         height, width = self.image_size
         egl = self.requested_renderer == "egl"
-        if egl and _egl_owner and _egl_owner[0] is not self:
+        if egl and _egl_holder() not in (None, self):
+            gc.collect()  # a dropped env in a reference cycle still holds the slot until collected
+        if egl and _egl_holder() not in (None, self):
             raise MarvlError(
                 "pybullet_renderer='egl': this process already has a live EGL Panda simulator, and PyBullet's "
                 "eglRenderer keeps its GL state in process globals (a second one blanks both frames). Close the "
@@ -189,7 +199,7 @@ class PandaAdapter(SimAdapter):
             egl,
         )
         if self.renderer == "egl":
-            _egl_owner[:] = [self]
+            _egl_owner[:] = [weakref.ref(self)]
             # the plugin draws its first two frames of a new simulator without shadows (its shadow map is not
             # ready yet); render them here so every frame the env returns is the settled picture
             with _captured_fds():  # (the first frames also print the GL vendor)
@@ -200,7 +210,7 @@ class PandaAdapter(SimAdapter):
     def _release(self) -> None:
         with _captured_fds():  # the EGL plugin prints "Destroy EGL OpenGL window." on disconnect
             self.env.close()
-        if _egl_owner and _egl_owner[0] is self:
+        if _egl_holder() is self:
             _egl_owner.clear()
 
     def _format(self, obs: dict[str, np.ndarray]) -> Any:
