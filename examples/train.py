@@ -1,60 +1,48 @@
-"""Train SB3 SAC or TD3 on a MARVL env with the paper's hyperparameters (Appendix B).
+"""Train SAC / TD3 / CrossQ on a MARVL env with the paper's hyperparameters (Appendix B), in SB3 or sbx (JAX).
 
-    python examples/train_sb3.py --env MARVL-drawer-open-v0 --reward marvl --backbone mini --steps 100000
+    python examples/train.py --env MARVL-reach-v0 --reward marvl --backbone mini --steps 100000 --lib sbx
     tensorboard --logdir runs/
 
-Logs to TensorBoard: SB3's rollout/success_rate and ep_rew_mean, and the reward diagnostics
-(marvl/r_vlm, marvl/score, marvl/stage, marvl/theta, marvl/r_task averaged over the logging
-interval). Writes runs/<name>/progress.csv for examples/plot_success.py. CPU-runnable at small
-budgets; uses the GPU when present.
+- ``--lib sb3`` is the reference implementation (PyTorch); ``--lib sbx`` runs the same algorithms and the
+  same SB3 VecEnv in JAX, with a ~2.5x cheaper update on this CPU (README "Training speed").
+- Every ``--eval-every`` steps: ``--eval-episodes`` episodes on a separate env (reward ``sparse``, so it
+  renders nothing; fixed seeds from 10000; the deterministic policy). Success rate = fraction of episodes
+  with any successful step; rows go to ``<run>/evals.csv``.
+- Resumable: at each evaluation the model and its replay buffer go to ``<run>/checkpoint/`` (atomically
+  replaced); run the same command again after an interruption and it continues from there. A finished
+  run writes ``<run>/done.json`` and is skipped. The episode in progress at the interruption is lost.
+- Logs to TensorBoard: SB3's rollout/success_rate and ep_rew_mean, and the reward diagnostics
+  (marvl/r_vlm, marvl/score, marvl/stage, marvl/theta, marvl/r_task averaged over the logging interval).
 """
 
 from __future__ import annotations
 
 import argparse
+import csv
+import json
+import os
+import shutil
+import sys
+import time
 from pathlib import Path
+from typing import Any
 
-import numpy as np
-from stable_baselines3 import SAC, TD3
-from stable_baselines3.common.callbacks import BaseCallback
-from stable_baselines3.common.logger import configure
-from stable_baselines3.common.noise import NormalActionNoise
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # runnable from a source checkout
 
-from marvl_envs.sb3 import make_sb3_vec_env
+from marvl_envs.threads import limit_threads
 
 # the paper's SAC settings (Appendix B, Table "Hyperparameters for MARVL and Baselines")
 PAPER = {"learning_rate": 3e-4, "batch_size": 256, "tau": 0.005, "gamma": 0.99, "learning_starts": 10_000}
 NET = [256, 256]
+EVAL_SEED = 10_000  # far from the training episodes' seeds (drawn from the run seed) and mini's held-out 100-104
+EVALS_FILE, DONE_FILE, CHECKPOINT_DIR = "evals.csv", "done.json", "checkpoint"
 
 
-class RewardDiagnostics(BaseCallback):
-    """Averages the env's reward diagnostics over each logging interval into TensorBoard."""
-
-    KEYS = ("r_vlm", "score", "stage", "theta", "r_task", "goal_similarity")
-
-    def __init__(self) -> None:
-        super().__init__()
-        self._sums: dict[str, list[float]] = {k: [] for k in self.KEYS}
-
-    def _on_step(self) -> bool:
-        for info in self.locals.get("infos", []):
-            for key in self.KEYS:
-                value = info.get(key)
-                if value is not None:
-                    self._sums[key].append(float(value))
-        return True
-
-    def _on_rollout_end(self) -> None:
-        for key, values in self._sums.items():
-            if values:
-                self.logger.record(f"marvl/{key}", float(np.mean(values)))
-            values.clear()
-
-
-def main() -> None:
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--env", default="MARVL-drawer-open-v0")
-    parser.add_argument("--algo", choices=("sac", "td3"), default="sac")
+    parser.add_argument("--lib", choices=("sb3", "sbx"), default="sbx")
+    parser.add_argument("--algo", choices=("sac", "td3", "crossq"), default="sac")
     parser.add_argument("--reward", default="marvl")
     parser.add_argument("--backbone", default="mini")
     parser.add_argument("--steps", type=int, default=100_000)
@@ -62,40 +50,234 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--learning-starts", type=int, default=PAPER["learning_starts"])
     parser.add_argument("--calibration", default="auto", help="calibration file, 'auto', or 'online'")
+    parser.add_argument("--goal-observation", choices=("hidden", "visible"), help="Meta-World (default: hidden)")
+    parser.add_argument("--image-size", type=int, help="square frame side (default: the encoder's input size)")
+    parser.add_argument("--eval-every", type=int, default=5000)
+    parser.add_argument("--eval-episodes", type=int, default=10)
+    parser.add_argument("--threads", type=int, default=None, help="cap every CPU thread pool (default: all cores)")
     parser.add_argument("--out", type=Path, default=Path("runs"))
+    parser.add_argument("--name", help="run folder name (default: <env>-<lib>-<algo>-<reward>-<backbone>-s<seed>)")
     parser.add_argument("--log-interval", type=int, default=4, help="episodes between log rows")
-    parser.add_argument(
-        "--stats-window", type=int, default=100, help="episodes the logged success rate averages over (SB3: 100)"
-    )
-    args = parser.parse_args()
+    parser.add_argument("--stats-window", type=int, default=100, help="episodes SB3's success rate averages over")
+    args = parser.parse_args(argv)
+    for flag in ("steps", "eval_every", "eval_episodes", "n_envs"):
+        if getattr(args, flag) < 1:
+            parser.error(f"--{flag.replace('_', '-')} must be >= 1")
+    return args
 
-    calibration = None if args.calibration == "online" else args.calibration
-    env_kwargs = {"reward": args.reward, "terminate_on_success": False}
+
+def run_name(args: argparse.Namespace) -> str:
+    return args.name or f"{args.env}-{args.lib}-{args.algo}-{args.reward}-{args.backbone}-s{args.seed}"
+
+
+def algorithm_class(lib: str, algo: str) -> Any:
+    if lib == "sbx":
+        import sbx
+
+        return {"sac": sbx.SAC, "td3": sbx.TD3, "crossq": sbx.CrossQ}[algo]
+    import stable_baselines3 as sb3
+
+    if algo == "crossq":
+        raise SystemExit("--algo crossq is sbx's (or sb3-contrib's); use --lib sbx")
+    return {"sac": sb3.SAC, "td3": sb3.TD3}[algo]
+
+
+def env_options(args: argparse.Namespace) -> dict[str, Any]:
+    options: dict[str, Any] = {"reward": args.reward, "terminate_on_success": False}
+    if args.goal_observation:
+        options["goal_observation"] = args.goal_observation
+    if args.image_size:
+        options["image_size"] = (args.image_size, args.image_size)
     if args.reward not in ("sparse", "dense"):
-        env_kwargs.update(backbone=args.backbone, calibration=calibration)
-    venv = make_sb3_vec_env(args.env, n_envs=args.n_envs, seed=args.seed, **env_kwargs)
+        options.update(backbone=args.backbone, calibration=None if args.calibration == "online" else args.calibration)
+    return options
+
+
+def build_model(args: argparse.Namespace, venv: Any) -> Any:
+    import numpy as np
+    from stable_baselines3.common.noise import NormalActionNoise
+
     act_dim = venv.action_space.shape[0]
-    common = dict(
+    common: dict[str, Any] = dict(
         learning_rate=PAPER["learning_rate"],
         batch_size=PAPER["batch_size"],
-        tau=PAPER["tau"],
         gamma=PAPER["gamma"],
         learning_starts=min(args.learning_starts, args.steps),
+        buffer_size=max(args.steps, 1),  # the whole run fits; a 1M default would pickle 1M rows per checkpoint
         policy_kwargs={"net_arch": NET},
         seed=args.seed,
         stats_window_size=args.stats_window,
         verbose=1,
     )
+    cls = algorithm_class(args.lib, args.algo)
     if args.algo == "sac":
-        model = SAC("MlpPolicy", venv, target_entropy=-act_dim / 2, **common)
-    else:
+        return cls("MlpPolicy", venv, tau=PAPER["tau"], target_entropy=-act_dim / 2, **common)
+    if args.algo == "td3":
         noise = NormalActionNoise(np.zeros(act_dim), 0.1 * np.ones(act_dim))
-        model = TD3("MlpPolicy", venv, action_noise=noise, **common)
-    name = f"{args.env}-{args.algo}-{args.reward}-{args.backbone}-s{args.seed}"
-    model.set_logger(configure(str(args.out / name), ["stdout", "csv", "tensorboard"]))
-    model.learn(total_timesteps=args.steps, callback=RewardDiagnostics(), log_interval=args.log_interval)
-    model.save(args.out / name / "model")
-    print(f"saved {args.out / name / 'model.zip'}")
+        return cls("MlpPolicy", venv, tau=PAPER["tau"], action_noise=noise, **common)
+    # CrossQ: no target network (no tau); its own defaults otherwise, with the paper's lr/batch/gamma/net
+    return cls("MlpPolicy", venv, target_entropy=-act_dim / 2, **common)
+
+
+def make_callbacks(args: argparse.Namespace, run_dir: Path) -> list[Any]:
+    import gymnasium as gym
+    import numpy as np
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    class RewardDiagnostics(BaseCallback):
+        """Averages the env's reward diagnostics over each logging interval into TensorBoard."""
+
+        KEYS = ("r_vlm", "score", "stage", "theta", "r_task", "goal_similarity")
+
+        def __init__(self) -> None:
+            super().__init__()
+            self._sums: dict[str, list[float]] = {k: [] for k in self.KEYS}
+
+        def _on_step(self) -> bool:
+            for info in self.locals.get("infos", []):
+                for key in self.KEYS:
+                    value = info.get(key)
+                    if value is not None:
+                        self._sums[key].append(float(value))
+            return True
+
+        def _on_rollout_end(self) -> None:
+            for key, values in self._sums.items():
+                if values:
+                    self.logger.record(f"marvl/{key}", float(np.mean(values)))
+                values.clear()
+
+    class EvaluateAndCheckpoint(BaseCallback):
+        """Success rate on a separate env every ``eval_every`` steps, then a resumable checkpoint."""
+
+        def __init__(self) -> None:
+            super().__init__()
+            options: dict[str, Any] = {"reward": "sparse", "terminate_on_success": True}
+            if args.goal_observation:
+                options["goal_observation"] = args.goal_observation
+            self.eval_env = gym.make(args.env, **options)
+            self.t0 = time.perf_counter()
+            self.next_eval = 0
+
+        def _on_training_start(self) -> None:
+            done = self.num_timesteps
+            self.next_eval = (done // args.eval_every + 1) * args.eval_every
+            if done == 0 and not (run_dir / EVALS_FILE).exists():
+                self._evaluate()  # the untrained policy: step 0 of every curve
+
+        def _on_step(self) -> bool:
+            if self.num_timesteps >= self.next_eval:
+                self.next_eval += args.eval_every
+                self._evaluate()
+                save_checkpoint(self.model, run_dir, self.num_timesteps, time.perf_counter() - self.t0)
+            return True
+
+        def _evaluate(self) -> None:
+            successes, returns = [], []
+            for i in range(args.eval_episodes):
+                obs, _ = self.eval_env.reset(seed=EVAL_SEED + i)
+                done, success, ret = False, False, 0.0
+                while not done:
+                    action, _ = self.model.predict(obs, deterministic=True)
+                    obs, reward, terminated, truncated, info = self.eval_env.step(action)
+                    success = success or bool(info.get("is_success"))
+                    ret += float(reward)
+                    done = terminated or truncated
+                successes.append(success)
+                returns.append(ret)
+            rate = float(np.mean(successes))
+            self.logger.record("eval/success_rate", rate)
+            append_row(run_dir / EVALS_FILE, {"step": self.num_timesteps, "success_rate": rate,
+                                              "mean_return": float(np.mean(returns)),
+                                              "wall_s": round(time.perf_counter() - self.t0, 1)})  # fmt: skip
+            print(f"[eval] step {self.num_timesteps}: success rate {rate:.2f}", flush=True)
+
+        def _on_training_end(self) -> None:
+            self.eval_env.close()
+
+    return [RewardDiagnostics(), EvaluateAndCheckpoint()]
+
+
+def append_row(path: Path, row: dict[str, Any]) -> None:
+    new = not path.exists()
+    with path.open("a", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(row))
+        if new:
+            writer.writeheader()
+        writer.writerow(row)
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def save_checkpoint(model: Any, run_dir: Path, steps: int, wall_s: float) -> None:
+    """Model + replay buffer into a fresh folder, then swapped in: an interruption leaves the old one whole."""
+    tmp, final = run_dir / f"{CHECKPOINT_DIR}.partial", run_dir / CHECKPOINT_DIR
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir()
+    model.save(tmp / "model.zip")
+    model.save_replay_buffer(tmp / "replay_buffer.pkl")
+    (tmp / "state.json").write_text(json.dumps({"steps": steps, "wall_s": round(wall_s, 1)}))
+    old = run_dir / f"{CHECKPOINT_DIR}.old"
+    shutil.rmtree(old, ignore_errors=True)
+    if final.exists():
+        final.rename(old)
+    tmp.rename(final)
+    shutil.rmtree(old, ignore_errors=True)
+
+
+def trim_evals(path: Path, up_to: int) -> None:
+    """Drop evaluation rows past the checkpoint we resume from (they will be measured again)."""
+    if not path.exists():
+        return
+    with path.open() as f:
+        rows = [r for r in csv.DictReader(f) if int(r["step"]) <= up_to]
+    path.unlink()
+    for row in rows:
+        append_row(path, row)
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = parse_args(argv)
+    if args.threads:
+        limit_threads(args.threads)  # before jax / torch / mujoco start their pools
+    from stable_baselines3.common.logger import configure
+
+    from marvl_envs.sb3 import make_sb3_vec_env
+
+    run_dir = args.out / run_name(args)
+    if (run_dir / DONE_FILE).exists():
+        print(f"skip {run_dir} (done)")
+        return
+    run_dir.mkdir(parents=True, exist_ok=True)
+    (run_dir / "args.json").write_text(json.dumps({k: str(v) for k, v in vars(args).items()}, indent=1))
+    venv = make_sb3_vec_env(args.env, n_envs=args.n_envs, seed=args.seed, **env_options(args))
+    checkpoint = run_dir / CHECKPOINT_DIR
+    if (checkpoint / "state.json").exists():
+        state = json.loads((checkpoint / "state.json").read_text())
+        model = algorithm_class(args.lib, args.algo).load(checkpoint / "model.zip", env=venv)
+        model.load_replay_buffer(checkpoint / "replay_buffer.pkl")
+        trim_evals(run_dir / EVALS_FILE, state["steps"])
+        print(f"resuming {run_dir} from step {state['steps']}")
+    else:
+        (run_dir / EVALS_FILE).unlink(missing_ok=True)
+        model = build_model(args, venv)
+    model.set_logger(configure(str(run_dir), ["stdout", "csv", "tensorboard"]))
+    t0, start = time.perf_counter(), model.num_timesteps
+    remaining = args.steps - model.num_timesteps
+    if remaining > 0:
+        model.learn(
+            total_timesteps=remaining,
+            callback=make_callbacks(args, run_dir),
+            log_interval=args.log_interval,
+            reset_num_timesteps=False,
+        )
+    wall = time.perf_counter() - t0
+    done = {"steps": int(model.num_timesteps), "wall_s_this_part": round(wall, 1),
+            "steps_per_s_this_part": round((model.num_timesteps - start) / max(wall, 1e-9), 2)}  # fmt: skip
+    (run_dir / DONE_FILE).write_text(json.dumps(done))
+    shutil.rmtree(checkpoint, ignore_errors=True)  # replay buffers are large; the result is evals.csv
+    venv.close()
+    print(f"done {run_dir}: {done}")
 
 
 if __name__ == "__main__":
