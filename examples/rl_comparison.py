@@ -1,0 +1,224 @@
+"""The RL comparison grid: tasks x reward modes x seeds, two runs at a time, resumable across sessions.
+
+    python examples/rl_comparison.py                                   # the default grid (README "RL evidence")
+    python examples/rl_comparison.py --tasks reach --modes sparse marvl --seeds 0 --steps 20000
+    python examples/plot_rl.py                                         # figure + table from docs/rl/results.csv
+
+Each run is ``examples/train.py`` in its own process with one thread per pool (``--threads 1``), so two
+runs share two cores without oversubscription. A run that finished (``done.json``) is skipped; an
+interrupted one resumes from its last checkpoint (model + replay buffer, written at every evaluation).
+Gated modes get their CTS threshold from ``marvl calibrate`` (random actions, ``--calibration-steps``)
+before their first run. After every finished run the evaluation rows of all runs of the grid are merged
+into ``--results`` (columns task, camera, mode, algo, seed, step, success_rate, goal_obs); with
+``--git-commit`` that file is committed, so a session that stops keeps what finished.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import os
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+PAPER_TASKS = ("reach", "button-press-topdown", "window-close", "panda-reach")
+DEFAULT_MODES = ("sparse", "marvl", "dense")
+UNGATED = ("sparse", "dense", "clip", "vlmrm", "tdp", "marvl-no-cts")  # modes with no CTS threshold to calibrate
+# outside the work tree, which a new session lays anew; checkpoints and logs live here, results in git
+DEFAULT_RUNS = Path(os.environ.get("MARVL_CACHE", Path.home() / ".cache" / "marvl_envs")).expanduser() / "rl-runs"
+COLUMNS = ("task", "camera", "mode", "algo", "seed", "step", "success_rate", "goal_obs")
+
+
+@dataclass(frozen=True)
+class Run:
+    task: str  # registry task name
+    camera: str | None  # None: the task's default camera (the id MARVL-<task>-v0)
+    mode: str
+    seed: int
+
+    @property
+    def env_id(self) -> str:
+        return f"MARVL-{self.task}-v0" if self.camera is None else f"MARVL-{self.task}-{self.camera}-v0"
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--tasks", nargs="+", default=list(PAPER_TASKS), help="task names; task@camera for a variant")
+    p.add_argument("--modes", nargs="+", default=list(DEFAULT_MODES))
+    p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    p.add_argument("--extra", nargs="*", default=[], help="more runs as task[@camera]:mode (every seed)")
+    p.add_argument("--steps", type=int, default=100_000)
+    p.add_argument("--eval-every", type=int, default=5000)
+    p.add_argument("--eval-episodes", type=int, default=10)
+    p.add_argument("--learning-starts", type=int, default=2000, help="random warm-up steps (paper: 10k of 1M)")
+    p.add_argument("--calibration-steps", type=int, default=5000, help="random-action steps for marvl calibrate")
+    p.add_argument("--lib", default="sbx")
+    p.add_argument("--algo", default="sac")
+    p.add_argument("--backbone", default="mini")
+    p.add_argument("--goal-observation", default="hidden", choices=("hidden", "visible"))
+    p.add_argument("--parallel", type=int, default=2, help="runs at a time (one core each)")
+    p.add_argument("--out", type=Path, default=DEFAULT_RUNS, help=f"run folders (default {DEFAULT_RUNS})")
+    p.add_argument("--results", type=Path, default=ROOT / "docs" / "rl" / "results.csv")
+    p.add_argument("--git-commit", action="store_true", help="commit --results after every finished run")
+    p.add_argument("--dry-run", action="store_true", help="print the grid and exit")
+    return p.parse_args(argv)
+
+
+def split_task(text: str) -> tuple[str, str | None]:
+    task, _, camera = text.partition("@")
+    return task, camera or None
+
+
+def grid(args: argparse.Namespace) -> list[Run]:
+    """Seed-major order: every task x mode of seed 0 first, so an interrupted grid is balanced."""
+    runs = [Run(*split_task(t), m, s) for s in args.seeds for t in args.tasks for m in args.modes]
+    for item in args.extra:
+        target, _, mode = item.rpartition(":")
+        if not target or not mode:
+            raise SystemExit(f"--extra {item!r}: expected task[@camera]:mode")
+        runs += [Run(*split_task(target), mode, s) for s in args.seeds]
+    return list(dict.fromkeys(runs))
+
+
+def is_metaworld(task: str) -> bool:
+    return not task.startswith("panda-")
+
+
+def run_dir(args: argparse.Namespace, run: Run) -> Path:
+    return args.out / f"{run.env_id}-{args.lib}-{args.algo}-{run.mode}-{args.backbone}-s{run.seed}"
+
+
+def train_command(args: argparse.Namespace, run: Run) -> list[str]:
+    cmd = [sys.executable, str(ROOT / "examples" / "train.py"), "--env", run.env_id, "--reward", run.mode,
+           "--lib", args.lib, "--algo", args.algo, "--backbone", args.backbone, "--seed", str(run.seed),
+           "--steps", str(args.steps), "--learning-starts", str(args.learning_starts), "--threads", "1",
+           "--out", str(args.out), "--name", run_dir(args, run).name, "--log-interval", "10",
+           "--eval-every", str(args.eval_every), "--eval-episodes", str(args.eval_episodes)]  # fmt: skip
+    if is_metaworld(run.task):
+        cmd += ["--goal-observation", args.goal_observation]
+    return cmd
+
+
+def calibrate(args: argparse.Namespace, run: Run) -> None:
+    """``marvl calibrate`` once per (id, mode) for gated modes; its file is what ``calibration="auto"`` finds."""
+    if run.mode in UNGATED:
+        return
+    marker = args.out / "calibrated" / f"{run.env_id}-{run.mode}-{args.backbone}-{args.calibration_steps}.done"
+    if marker.exists():
+        return
+    marker.parent.mkdir(parents=True, exist_ok=True)
+    cmd = [sys.executable, "-m", "marvl_envs.cli", "calibrate", run.env_id, "--backbone", args.backbone,
+           "--reward", run.mode, "--steps", str(args.calibration_steps)]  # fmt: skip
+    if is_metaworld(run.task):
+        cmd += ["--option", f"goal_observation={args.goal_observation}"]
+    print("calibrating:", " ".join(cmd[2:]), flush=True)
+    with (marker.parent / "calibrate.log").open("ab") as log:
+        subprocess.run(cmd, check=True, env=one_thread_env(), cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
+    marker.write_text(time.strftime("%Y-%m-%d %H:%M:%S"))
+
+
+def one_thread_env() -> dict[str, str]:
+    env = dict(os.environ)
+    env.update(OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", LP_NUM_THREADS="1")
+    return env
+
+
+def merge_results(args: argparse.Namespace, runs: list[Run]) -> int:
+    """All evaluation rows of the grid's runs into ``args.results`` (rewritten whole, atomically)."""
+    rows = []
+    for run in runs:
+        path = run_dir(args, run) / "evals.csv"
+        if not path.exists():
+            continue
+        with path.open() as f:
+            for r in csv.DictReader(f):
+                rows.append({"task": run.task, "camera": run.camera or "default", "mode": run.mode,
+                             "algo": f"{args.lib}-{args.algo}", "seed": run.seed, "step": int(r["step"]),
+                             "success_rate": float(r["success_rate"]),
+                             "goal_obs": args.goal_observation if is_metaworld(run.task) else "visible"})  # fmt: skip
+    old = []
+    if args.results.exists():  # keep rows of runs outside this invocation's grid
+        ours = {(r["task"], r["camera"] or "default", r["mode"], str(r["seed"])) for r in rows}
+        with args.results.open() as f:
+            old = [r for r in csv.DictReader(f) if (r["task"], r["camera"], r["mode"], r["seed"]) not in ours]
+    merged = sorted([*old, *rows], key=lambda r: (r["task"], r["camera"], r["mode"], int(r["seed"]), int(r["step"])))
+    args.results.parent.mkdir(parents=True, exist_ok=True)
+    tmp = args.results.with_suffix(".csv.tmp")
+    with tmp.open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=COLUMNS)
+        writer.writeheader()
+        writer.writerows({k: r[k] for k in COLUMNS} for r in merged)
+    tmp.replace(args.results)
+    return len(merged)
+
+
+def result_key(run: Run) -> tuple[str, str, str, str]:
+    return run.task, run.camera or "default", run.mode, str(run.seed)
+
+
+def finished_in_results(args: argparse.Namespace) -> set[tuple[str, str, str, str]]:
+    """Runs whose rows in ``args.results`` reach the budget: done, even if their run folder is gone."""
+    if not args.results.exists():
+        return set()
+    algo = f"{args.lib}-{args.algo}"
+    with args.results.open() as f:
+        return {(r["task"], r["camera"], r["mode"], r["seed"]) for r in csv.DictReader(f)
+                if r["algo"] == algo and int(r["step"]) >= args.steps}  # fmt: skip
+
+
+def git_commit(path: Path, message: str) -> None:
+    for _ in range(5):  # another process may hold the index lock for a moment
+        subprocess.run(["git", "add", str(path)], cwd=ROOT, check=False)
+        done = subprocess.run(["git", "commit", "-q", "-m", message, "--", str(path)], cwd=ROOT, check=False)
+        if done.returncode == 0:
+            return
+        time.sleep(3)
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = parse_args(argv)
+    runs = grid(args)
+    finished = finished_in_results(args)
+    todo = [r for r in runs if not (run_dir(args, r) / "done.json").exists() and result_key(r) not in finished]
+    print(f"{len(runs)} runs in the grid, {len(runs) - len(todo)} done, {len(todo)} to go", flush=True)
+    if args.dry_run:
+        for r in todo:
+            print(" ", r.env_id, r.mode, f"seed {r.seed}")
+        return
+    args.out.mkdir(parents=True, exist_ok=True)
+    active: dict[Run, subprocess.Popen[bytes]] = {}
+    failed: list[Run] = []
+    while todo or active:
+        while todo and len(active) < args.parallel:
+            run = todo.pop(0)
+            calibrate(args, run)
+            folder = run_dir(args, run)
+            folder.mkdir(parents=True, exist_ok=True)
+            log = (folder / "train.log").open("ab")
+            print(f"start {folder.name}", flush=True)
+            active[run] = subprocess.Popen(train_command(args, run), stdout=log, stderr=subprocess.STDOUT,
+                                           env=one_thread_env(), cwd=ROOT)  # fmt: skip
+        time.sleep(5)
+        for run, proc in list(active.items()):
+            if proc.poll() is None:
+                continue
+            del active[run]
+            name = run_dir(args, run).name
+            if proc.returncode != 0:
+                failed.append(run)
+                print(f"FAILED {name} (rc {proc.returncode}); see {run_dir(args, run) / 'train.log'}", flush=True)
+                continue
+            n = merge_results(args, runs)
+            print(f"finished {name}; {args.results} has {n} rows", flush=True)
+            if args.git_commit:
+                git_commit(args.results, f"RL results: {run.env_id} {run.mode} seed {run.seed} finished")
+    if failed:
+        raise SystemExit(f"{len(failed)} runs failed: {[run_dir(args, r).name for r in failed]}")
+
+
+if __name__ == "__main__":
+    main()
