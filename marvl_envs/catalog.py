@@ -5,6 +5,7 @@ Kept apart from ``__init__`` so modules can reach the registry without import cy
 
 from __future__ import annotations
 
+import os
 import threading
 from pathlib import Path
 
@@ -27,6 +28,17 @@ def data_dir(name: str) -> Path:
     if inside.is_dir():
         return inside
     return _PACKAGE_DIR.parent / name
+
+
+def cache_dir() -> Path:
+    """``$MARVL_CACHE``, else ``~/.cache/marvl_envs``: calibration files, and goal sets ``marvl goals`` wrote
+    for an installed package (it never writes into site-packages)."""
+    return Path(os.environ.get("MARVL_CACHE", Path.home() / ".cache" / "marvl_envs"))
+
+
+def is_builtin(source: str) -> bool:
+    """Whether a registry entry's ``source`` file is one of the package's own registry files."""
+    return bool(source) and Path(source).resolve().parent == data_dir("registry").resolve()
 
 
 def builtin_files() -> list[Path]:
@@ -62,7 +74,8 @@ def _register_ids(ids: dict[str, tuple[str, str | None]], reg: Registry) -> None
             entry_point=ENTRY_POINT,
             vector_entry_point=VECTOR_ENTRY_POINT,
             max_episode_steps=steps,
-            kwargs={"task": task, "camera": camera},
+            # id_camera: MarvlEnv refuses a camera= option that contradicts the camera the id names
+            kwargs={"task": task, "camera": camera, **({"id_camera": camera} if camera else {})},
         )
 
 

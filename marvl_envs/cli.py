@@ -6,6 +6,8 @@ Run ``marvl <command> --help`` for each command's options.
 from __future__ import annotations
 
 import argparse
+import os
+import shutil
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -27,8 +29,18 @@ def _resolve_targets(target: str) -> list[tuple[str, str | None]]:
     raise unknown_choice("env id or task", target, [*reg.tasks, *ids, "all"])
 
 
+def _register_files(files: Sequence[Path] | None) -> None:
+    """``--registry FILE``: the user's registry files, so their tasks can be named."""
+    import marvl_envs
+
+    for path in files or ():
+        marvl_envs.register_file(path)
+
+
 def cmd_list(args: argparse.Namespace) -> int:
     reg = catalog.registry()
+    if args.suite and args.suite not in reg.suites:
+        raise unknown_choice("suite", args.suite, reg.suites)
     if args.ids:
         print("\n".join(catalog.env_ids()))
         return 0
@@ -43,17 +55,20 @@ def cmd_list(args: argparse.Namespace) -> int:
 def cmd_goals(args: argparse.Namespace) -> int:
     from marvl_envs.goal_generation import generate
 
+    _register_files(args.registry)
     targets = _resolve_targets(args.target)
     tasks = list(dict.fromkeys(t for t, _ in targets))
     camera_filter = args.camera or ([c for _, c in targets if c] or None)
     written = generate(tasks, cameras=camera_filter, seed=args.seed, retries=args.retries, root=args.out)
-    print(f"wrote {len(written)} goal sets under {args.out or 'the package goals/ folder'}")
+    roots = sorted({str(path.parent.parent) for path in written})  # <root>/<task>/<camera>
+    print(f"wrote {len(written)} goal sets under {', '.join(roots) or args.out}")
     return 0
 
 
 def cmd_render(args: argparse.Namespace) -> int:
     from marvl_envs.contact_sheet import contact_sheet
 
+    _register_files(args.registry)
     (task, _), *_ = _resolve_targets(args.target)
     out = Path(args.out or f"{task}-goals.png")
     contact_sheet(task, out, root=args.goals)
@@ -101,6 +116,11 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
     from marvl_envs.policy_eval import evaluate_on_cameras, format_table
+
+    if not args.model.is_file():  # SB3 would add ".zip" and fail on "missing.zip.zip" in a traceback
+        raise MarvlError(f"no model file at {args.model}; give the .zip an SB3 model.save() wrote")
+    if args.env_id not in catalog.env_ids():
+        raise unknown_choice("env id", args.env_id, catalog.env_ids(), "see `marvl list --ids`")
 
     results = evaluate_on_cameras(
         args.model, args.env_id, episodes=args.episodes, seed=args.seed, reward=args.reward,
@@ -169,7 +189,7 @@ def cmd_finetune(args: argparse.Namespace) -> int:
                  "grad_accumulation": args.grad_accumulation, "lr": args.lr,
                  "warmup_epochs": args.warmup_epochs, "seed": args.seed, "perceptual": args.perceptual}  # fmt: skip
     config = FinetuneConfig.from_json({**config.to_json(), **{k: v for k, v in overrides.items() if v is not None}})
-    data = args.data
+    data, collected = args.data, False
     if data is None:
         if not args.smoke:
             raise MarvlError("--data is required (a folder written by `marvl collect`); or pass --smoke")
@@ -177,8 +197,19 @@ def cmd_finetune(args: argparse.Namespace) -> int:
         if not (data / "manifest.json").is_file():
             smoke_data = CollectConfig(tasks=("drawer-open", "reach"), images=12, views=3, image_size=64)
             collect_multiview(smoke_data, data)
-    finetune(data, out, config, device=args.device, overwrite=args.overwrite)
-    print(f"wrote {out / 'model.safetensors'} and {out / 'config.json'}: use backbone='finetuned:{out}'")
+            collected = True
+    finished_before = (out / "config.json").is_file() and not args.overwrite
+    try:
+        finetune(data, out, config, device=args.device, overwrite=args.overwrite)
+    except MarvlError:
+        if collected:  # a refused smoke run leaves nothing of its own behind (an interrupted one resumes)
+            shutil.rmtree(data, ignore_errors=True)
+        raise
+    if finished_before:
+        print(f"{out} already holds this finished fine-tune; nothing was written (--overwrite redoes it): "
+              f"use backbone='finetuned:{out}'")  # fmt: skip
+    else:
+        print(f"wrote {out / 'model.safetensors'} and {out / 'config.json'}: use backbone='finetuned:{out}'")
     if args.report:
         from marvl_envs.finetune.report import format_report
         from marvl_envs.finetune.run_report import write_finetune_report
@@ -203,13 +234,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--camera", nargs="+", help="only these cameras (default: every declared camera)")
     p.add_argument("--seed", type=int, default=0, help="oracle rollout seed (default 0)")
     p.add_argument("--retries", type=int, default=10, help="further seeds to try when the oracle fails (default 10)")
-    p.add_argument("--out", type=Path, help="goals folder to write (default: the package's goals/)")
+    p.add_argument(
+        "--out", type=Path,
+        help="goals folder to write (default: beside a user task's registry file; for built-in tasks the "
+        "package's goals/ in a source checkout, $MARVL_CACHE/goals when installed)",
+    )  # fmt: skip
+    p.add_argument("--registry", type=Path, action="append", metavar="FILE",
+                   help="a user registry file whose tasks to generate (repeatable)")  # fmt: skip
     p.set_defaults(func=cmd_goals)
 
     p = sub.add_parser("render", help="contact sheet PNG of a task's start frame and stage goals per camera")
     p.add_argument("target", help="env id or task name")
     p.add_argument("--out", help="output PNG (default <task>-goals.png)")
-    p.add_argument("--goals", type=Path, help="goals folder to read (default: the package's)")
+    p.add_argument("--goals", type=Path, help="goals folder to read (default: where envs find them)")
+    p.add_argument("--registry", type=Path, action="append", metavar="FILE", help="a user registry file (repeatable)")
     p.set_defaults(func=cmd_render)
 
     p = sub.add_parser("calibrate", help="run random actions and write the CTS threshold file")
@@ -301,6 +339,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (MarvlError, gym.error.Error) as exc:
         print(f"marvl {args.command}: error: {exc}", file=sys.stderr)
         return 2
+    except BrokenPipeError:  # `marvl list | head -1`: the reader left; stop quietly, as other Unix tools do
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())  # the interpreter's own flush at exit would raise again
+        return 141  # 128 + SIGPIPE, what the shell reports for a tool killed by the broken pipe
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -22,6 +22,7 @@ from marvl_envs import catalog
 from marvl_envs.errors import MarvlError, unknown_choice, unknown_option
 from marvl_envs.registry import (
     BACKEND_CAMERA_KINDS,
+    GOAL_MODES,
     RENDER_QUALITIES,
     REWARD_PARAMS,
     CameraSpec,
@@ -70,6 +71,8 @@ class MarvlEnv(gym.Env):
             action space (``"clip"``, default) or raise (``"raise"``).
         goal_mode: ``fixed`` (shipped goal images) or ``episode`` (goals rendered for this episode
             by an oracle rollout in a scratch simulator); default from the registry.
+        id_camera: set by the env id's registration (``MARVL-<task>-<camera>-v0``); a different
+            ``camera`` is refused rather than rendered under the id's name.
         calibration: path of a ``marvl calibrate`` file (the CTS threshold then comes from it), or
             ``"auto"``: the file ``marvl calibrate`` wrote to its default place, if any; else online.
         device, precision: encoder placement and autocast (``fp32`` | ``bf16`` | ``fp16``).
@@ -97,6 +100,7 @@ class MarvlEnv(gym.Env):
         calibration: str | os.PathLike[str] | None = None,
         device: str | None = None,
         precision: str | None = None,
+        id_camera: str | None = None,
         **reward_params: Any,
     ) -> None:
         reg = catalog.registry()
@@ -104,6 +108,11 @@ class MarvlEnv(gym.Env):
             raise unknown_choice("task", task, reg.tasks, "see marvl_envs.ENV_IDS or `marvl list`")
         self.task_spec = reg.tasks[task]
         suite = reg.suites[self.task_spec.suite]
+        if id_camera is not None and camera != id_camera:  # the id names a camera, so must the option
+            raise MarvlError(
+                f"camera={camera!r} conflicts with the env id's camera {id_camera!r}: pass camera=... to the "
+                f"default-camera id MARVL-{task}-v0, or use the id of the camera you want"
+            )
         self.camera_spec = self._resolve_camera(camera)
         if render_mode not in (None, *self.metadata["render_modes"]):
             raise unknown_choice("render_mode", render_mode, self.metadata["render_modes"])
@@ -113,6 +122,14 @@ class MarvlEnv(gym.Env):
             raise unknown_choice("render_quality", quality, RENDER_QUALITIES)
         if invalid_action not in INVALID_ACTION_POLICIES:
             raise unknown_choice("invalid_action", invalid_action, INVALID_ACTION_POLICIES)
+        if goal_mode is not None and goal_mode not in GOAL_MODES:
+            raise unknown_choice("goal_mode", goal_mode, GOAL_MODES)
+        if not isinstance(terminate_on_success, (bool, np.bool_)):  # bool("no") is True
+            raise MarvlError(f"terminate_on_success={terminate_on_success!r}: expected True or False")
+        if calibration is not None and not isinstance(calibration, (str, os.PathLike)):
+            raise MarvlError(
+                f'calibration={calibration!r}: expected the path of a `marvl calibrate` file, "auto" or None'
+            )
         for key in reward_params:
             if key not in REWARD_PARAMS or key == "mode":
                 valid = [*sorted(set(REWARD_PARAMS) - {"mode"}), *_MAKE_OPTIONS]
@@ -132,6 +149,7 @@ class MarvlEnv(gym.Env):
             calibration=calibration,
             device=device,
             precision=precision,
+            id_camera=id_camera,
             **reward_params,
         )
         height, width = image_size or suite.image_size
@@ -257,15 +275,32 @@ class MarvlEnv(gym.Env):
         return partial["obs"], float(reward), terminated, truncated, info
 
     def _check_action(self, action: Any) -> np.ndarray:
-        action = np.asarray(action, dtype=np.float32)
-        if action.shape != self.action_space.shape:
-            raise MarvlError(f"action has shape {action.shape}; expected {self.action_space.shape}")
-        bad = ~np.isfinite(action)
+        try:
+            raw = np.asarray(action)
+        except (TypeError, ValueError) as e:  # ragged lists and the like
+            raise MarvlError(f"action {action!r:.200}: not an array of numbers ({e})") from None
+        # bools, strings, complex numbers and objects (a dict) would cast silently or fail deep in numpy
+        if raw.dtype.kind not in "iuf":
+            raise MarvlError(
+                f"action {action!r:.200} has dtype {raw.dtype} ({type(action).__name__}); expected real numbers, "
+                f"e.g. a float32 array of shape {self.action_space.shape}"
+            )
+        if raw.shape != self.action_space.shape:
+            raise MarvlError(f"action has shape {raw.shape}; expected {self.action_space.shape}")
+        wide = raw.astype(np.float64)  # checked before the float32 cast, which turns 1e40 into inf
+        bad = ~np.isfinite(wide)
         if bad.any():
             raise MarvlError(
-                f"action has non-finite entries at indices {np.flatnonzero(bad).tolist()} ({action.tolist()}); "
+                f"action has non-finite entries at indices {np.flatnonzero(bad).tolist()} ({wide.tolist()}); "
                 "a NaN/inf action usually means the policy diverged"
             )
+        huge = np.abs(wide) > np.finfo(np.float32).max
+        if huge.any():
+            raise MarvlError(
+                f"action has entries beyond float32's range at indices {np.flatnonzero(huge).tolist()} "
+                f"({wide.tolist()}); a policy that far out has usually diverged"
+            )
+        action = wide.astype(np.float32)
         low, high = self.action_space.low, self.action_space.high
         if self.invalid_action == "raise" and ((action < low) | (action > high)).any():
             raise MarvlError(f"action {action.tolist()} is outside the action space [{low.tolist()}, {high.tolist()}]")

@@ -14,7 +14,7 @@ from tqdm.auto import tqdm
 
 from marvl_envs import catalog
 from marvl_envs.errors import unknown_choice
-from marvl_envs.goals import GoalError, goals_dir, oracle_goal_frames, write_goal_set
+from marvl_envs.goals import GoalError, default_goals_root, oracle_goal_frames, write_goal_set
 
 
 def generate(
@@ -24,11 +24,11 @@ def generate(
     retries: int = 10,
     root: Path | None = None,
 ) -> list[Path]:
-    """Write goal sets for ``tasks`` x their cameras (or only ``cameras``); returns the folders."""
+    """Write goal sets for ``tasks`` x their cameras (or only ``cameras``) under ``root`` (default: each
+    task's :func:`~marvl_envs.goals.default_goals_root`); returns the folders."""
     from marvl_envs.env import make_adapter
 
     reg = catalog.registry()
-    root = Path(root) if root is not None else goals_dir()
     written: list[Path] = []
     for task_name in (bar := tqdm(list(tasks), desc="goal images", unit="task")):
         bar.set_postfix_str(task_name)
@@ -51,8 +51,9 @@ def generate(
             else:
                 raise GoalError(f"task {task_name!r}: no seed in {seed}..{seed + retries} works: " + " | ".join(errors))
             for spec in specs:
+                where = Path(root) if root is not None else default_goals_root(task)
                 written.append(
-                    write_goal_set(task, spec, frames[spec.name], seed + attempt, adapter.backend_version(), root)
+                    write_goal_set(task, spec, frames[spec.name], seed + attempt, adapter.backend_version(), where)
                 )
         finally:
             adapter.close()

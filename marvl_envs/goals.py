@@ -77,24 +77,53 @@ def png_bytes(image: np.ndarray) -> bytes:
     return buf.getvalue()
 
 
+def cache_goals_dir() -> Path:
+    """``$MARVL_CACHE/goals``: where ``marvl goals`` writes built-in tasks' goal sets for an installed package."""
+    return catalog.cache_dir() / "goals"
+
+
 def goals_root_for(task: TaskSpec) -> Path:
-    """Where a task's goal sets live: ``goals/`` beside a user's registry file if it has one, else the package's."""
-    if task.source:
+    """Where a task's goal sets live: ``goals/`` beside a user's registry file if it has one; for an installed
+    package the ones ``marvl goals`` wrote to the cache, if any; else the package's."""
+    if task.source and not catalog.is_builtin(task.source):
         here = Path(task.source).parent
-        if (here / "goals" / task.name).is_dir() and here.resolve() != catalog.data_dir("registry").resolve():
+        if (here / "goals" / task.name).is_dir():
             return here / "goals"
+    if _installed(goals_dir()) and (cache_goals_dir() / task.name).is_dir():  # a source checkout: its own only
+        return cache_goals_dir()
     return goals_dir()
+
+
+def _installed(path: Path) -> bool:
+    return any(part in ("site-packages", "dist-packages") for part in path.resolve().parts)
+
+
+def default_goals_root(task: TaskSpec) -> Path:
+    """Where ``marvl goals`` writes a task's goal sets without ``--out`` (and :func:`goals_root_for` finds them):
+    beside a user's registry file; the package's ``goals/`` in a source checkout; the cache when the package
+    is installed (a wheel's files belong to pip, and are overwritten or lost at the next install)."""
+    if task.source and not catalog.is_builtin(task.source):
+        return Path(task.source).parent / "goals"
+    return cache_goals_dir() if _installed(goals_dir()) else goals_dir()
+
+
+def regenerate_hint(task: TaskSpec, camera: str | None = None) -> str:
+    """The ``marvl goals`` command that writes this task's goal sets (a user's task needs its registry file)."""
+    cmd = f"marvl goals {task.name}" + (f" --camera {camera}" if camera else "")
+    if task.source and not catalog.is_builtin(task.source):
+        cmd += f" --registry {task.source}"
+    return f"`{cmd}`"
 
 
 def load_fixed_goals(task: TaskSpec, camera: CameraSpec, root: Path | None = None) -> GoalFrames:
     """The shipped (or user-supplied) goal images of a task seen from a camera, hash-checked.
 
     ``root`` defaults to :func:`goals_root_for`: a user's registry file may keep its goal sets beside
-    it, written with ``marvl goals <task> --out <that folder>/goals``.
+    it, written there by ``marvl goals <task> --registry <that file>``.
     """
     folder = (root or goals_root_for(task)) / task.name / camera.name
     what = f"task {task.name!r}, camera {camera.name!r}"
-    fix = f"regenerate with `marvl goals {task.name} --camera {camera.name}`"
+    fix = f"regenerate with {regenerate_hint(task, camera.name)}"
     user = [s.goal for s in task.stages]
     manifest: dict[str, Any] | None = None
     manifest_path = folder / MANIFEST

@@ -17,6 +17,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from marvl_envs import catalog
+from marvl_envs.errors import MarvlError
 
 
 def load_sb3_model(path: Path) -> Any:
@@ -28,7 +29,7 @@ def load_sb3_model(path: Path) -> Any:
             return algo.load(str(path), device="cpu")
         except Exception as exc:  # wrong algorithm class for this zip: try the next one
             errors.append(f"{algo.__name__}: {exc}")
-    raise ValueError(f"{path}: not an SB3 SAC/TD3/PPO model ({'; '.join(errors)})")
+    raise MarvlError(f"{path}: not an SB3 SAC/TD3/PPO model ({'; '.join(errors)})")
 
 
 def evaluate_on_cameras(

@@ -24,7 +24,8 @@ from types import MappingProxyType
 from typing import Any
 
 from marvl_envs.conditions import Condition, ConditionError
-from marvl_envs.errors import RegistryError, closest_first
+from marvl_envs.errors import MarvlError, RegistryError, closest_first
+from marvl_envs.reward.modes import MODES, RewardParams
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -229,6 +230,10 @@ def load_file(path: str | Path) -> Registry:
         data = tomllib.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise RegistryError(f"{where}: registry file not found") from None
+    except UnicodeDecodeError as exc:
+        raise RegistryError(f"{where}: not UTF-8 text ({exc}); save the registry file as UTF-8") from None
+    except OSError as exc:  # a folder, no permission, ...
+        raise RegistryError(f"{where}: cannot read the registry file ({exc.strerror or exc})") from None
     except tomllib.TOMLDecodeError as exc:
         raise RegistryError(f"{where}: not valid TOML: {exc}") from None
     _check_keys(data, {"schema": int, "reward": dict, "suites": dict, "cameras": dict, "tasks": dict}, where, "")
@@ -319,7 +324,17 @@ def _choice(value: str, choices: Iterable[str], where: str, entry: str) -> str:
 
 def _parse_reward(entry: Mapping[str, Any], where: str, name: str) -> dict[str, Any]:
     _check_keys(entry, REWARD_PARAMS, where, name)
-    return {k: (float(v) if REWARD_PARAMS[k] is float else v) for k, v in entry.items()}
+    params: dict[str, Any] = {k: (float(v) if REWARD_PARAMS[k] is float else v) for k, v in entry.items()}
+    # the values gym.make would refuse are refused here, so a file that registers also makes
+    for key, value in params.items():
+        if key == "mode":
+            _choice(value, MODES, where, f"{name}.mode")
+            continue
+        try:
+            RewardParams(**{key: value})
+        except MarvlError as exc:
+            raise RegistryError(f"{where}: {name}.{key}: {exc}") from None
+    return params
 
 
 def _parse_suite(name: str, entry: Mapping[str, Any], where: str) -> SuiteSpec:
@@ -437,6 +452,9 @@ def _parse_stage(task: str, index: int, entry: Mapping[str, Any], path: Path) ->
     if "goal" in entry:  # user-supplied goal image, relative to the registry file
         goal = Path(entry["goal"]).expanduser()
         goal = goal if goal.is_absolute() else path.parent / goal
+        if not goal.is_file():  # now, not at the first reset of an env that needs it
+            raise RegistryError(f"{where}: {entry_name}.goal: no image file at {goal} (relative paths start at the "
+                                "registry file's folder)")  # fmt: skip
     return StageSpec(text=entry["text"].strip(), until=until, goal=goal)
 
 

@@ -72,8 +72,9 @@ class SimInfo:
 
 
 # --- the worker process (no torch here) ------------------------------------------------------------------------
-def _worker_main(conn: Connection, parent_pid: int) -> None:
+def _worker_main(conn: Connection, parent_pid: int, environment: dict[str, str]) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the main process's to handle; it closes us
+    os.environ.update(environment)  # before the simulator and its GL library are loaded
     state = _WorkerState()
     try:
         while True:
@@ -196,6 +197,17 @@ def start_context() -> Any:
     return mp.get_context(method)
 
 
+def worker_environment(num_workers: int) -> dict[str, str]:
+    """Environment variables for the workers: each one's share of the cores for Mesa's llvmpipe.
+
+    llvmpipe starts one rasterizer thread per core in every GL context; W workers would start W times
+    that. The user's LP_NUM_THREADS wins. (forkserver children see the environment of the moment the
+    forkserver started, so it is passed explicitly.)
+    """
+    share = max(1, (os.cpu_count() or 1) // num_workers)
+    return {"LP_NUM_THREADS": os.environ.get("LP_NUM_THREADS", str(share))}
+
+
 class WorkerPool:
     """W render worker processes owning N sub-env slots (contiguous blocks, sizes differing by at most one).
 
@@ -226,11 +238,15 @@ class WorkerPool:
             context.set_forkserver_preload(["__main__", "marvl_envs.env"])
         self.connections: list[Connection] = []
         self.processes: list[Any] = []
+        environment = worker_environment(num_workers)
         try:
             for k in range(num_workers):
                 parent_end, child_end = context.Pipe(duplex=True)
                 process = context.Process(
-                    target=_worker_main, args=(child_end, os.getpid()), name=f"marvl-render-worker-{k}", daemon=True
+                    target=_worker_main,
+                    args=(child_end, os.getpid(), environment),
+                    name=f"marvl-render-worker-{k}",
+                    daemon=True,
                 )
                 process.start()
                 child_end.close()  # else the worker would not see EOF when this process dies

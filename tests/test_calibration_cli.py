@@ -116,10 +116,11 @@ def test_auto_finds_the_default_path(monkeypatch, tmp_path):
     _, _, before = first_step(calibration="auto")  # nothing there yet: online calibration
     assert before["calibrating"] and before["theta"] is None
     written = calibrate(DRAWER, steps=12, backbone=TINY)
-    assert written == default_calibration_path("drawer-open", "corner2", TINY, "marvl")
     assert written.is_relative_to(tmp_path / "calibration") and written.is_file()
     theta = json.loads(written.read_text())["theta"]
     base, _, info = first_step(calibration="auto")
+    assert written == default_calibration_path(base.reward_model.calibration_key())
+    assert written.name.startswith(f"drawer-open--corner2--{TINY}--marvl--")
     assert np.array_equal(base.reward_model.calibrator.theta, theta)
     assert not info["calibrating"] and info["theta"] == theta[info["stage"]]
     _, _, other = first_step("MARVL-drawer-open-corner3-v0", calibration="auto")  # another camera: other file

@@ -163,7 +163,10 @@ def test_interrupted_run_resumes_to_the_same_weights(data_dir: Path, smoke_run: 
         get_encoder(f"finetuned:{run}", device="cpu")
     with pytest.raises(FinetuneError, match="lr"):
         finetune(data_dir, run, FinetuneConfig.from_json({**FinetuneConfig.smoke().to_json(), "lr": 1e-3}))
+    before = torch.load(run / "checkpoint.pt", weights_only=True)["seconds"]  # the first part's training time
+    assert before > 0
     finetune(data_dir, run, FinetuneConfig.smoke(), progress=False)  # resumes at epoch 3
+    assert json.loads((run / "config.json").read_text())["seconds"] >= round(before, 1)  # both parts' time
     history = json.loads((run / "history.json").read_text())
     assert [h["epoch"] for h in history] == [1, 2, 3]
     assert (run / "model.safetensors").read_bytes() == (smoke_run / "model.safetensors").read_bytes()
@@ -173,6 +176,10 @@ def test_finished_run_is_not_redone_and_foreign_folders_are_refused(data_dir: Pa
                                                                     tmp_path: Path) -> None:  # fmt: skip
     stamp = (smoke_run / "model.safetensors").stat().st_mtime_ns
     finetune(data_dir, smoke_run, FinetuneConfig.smoke(), progress=False)
+    assert (smoke_run / "model.safetensors").stat().st_mtime_ns == stamp
+    other = FinetuneConfig.from_json({**FinetuneConfig.smoke().to_json(), "lr": 1e-3})
+    with pytest.raises(FinetuneError, match="a finished run with a different settings lr"):
+        finetune(data_dir, smoke_run, other, progress=False)  # not "done" under settings it never ran with
     assert (smoke_run / "model.safetensors").stat().st_mtime_ns == stamp
     (tmp_path / "notes.txt").write_text("mine")
     with pytest.raises(FinetuneError, match="not empty"):
@@ -210,6 +217,15 @@ def test_cli_smoke_with_report(tmp_path: Path, capsys: pytest.CaptureFixture[str
     for name in ("tsne.png", "similarity.png", "reconstructions.png"):
         assert (out / "report" / name).stat().st_size > 5000
     assert main(["finetune", "--out", str(tmp_path / "x")]) == 2  # no --data and no --smoke
+    assert main(["finetune", "--smoke", "--out", str(out)]) == 0  # again: finished, nothing to do
+    printed = capsys.readouterr().out
+    assert "nothing was written" in printed and "wrote" not in printed
+    busy = tmp_path / "busy"
+    busy.mkdir()
+    (busy / "notes.txt").write_text("mine")
+    assert main(["finetune", "--smoke", "--out", str(busy)]) == 2  # refused after collecting its images
+    assert "not empty" in capsys.readouterr().err
+    assert not (tmp_path / "busy-data").exists() and (busy / "notes.txt").read_text() == "mine"
 
 
 def test_finetuned_mini_keeps_minis_reward_settings(data_dir: Path, tmp_path: Path) -> None:

@@ -239,9 +239,20 @@ def test_user_goal_images_are_used(tmp_path):
         env.close()
 
 
+def test_missing_user_goal_image_is_refused_at_register_time(tmp_path):
+    folder = copy_goal_set(tmp_path)
+    with pytest.raises(marvl_envs.RegistryError) as exc:
+        register_user_goal_task(tmp_path, ["missing.png", str(folder / "stage-1.png")])
+    message = str(exc.value)
+    assert str(tmp_path / "user.toml") in message and ".stages[0].goal" in message
+    assert str(tmp_path / "missing.png") in message
+
+
 def test_missing_user_goal_image_names_path_task_and_stage(tmp_path):
     folder = copy_goal_set(tmp_path)
+    (tmp_path / "missing.png").write_bytes((folder / "stage-0.png").read_bytes())
     name = register_user_goal_task(tmp_path, ["missing.png", str(folder / "stage-1.png")])
+    (tmp_path / "missing.png").unlink()  # deleted after registering: the env still names it
     with pytest.raises(GoalError) as exc:
         gym.make(f"MARVL-{name}-v0", backbone=TINY)
     message = str(exc.value)

@@ -1,7 +1,9 @@
 """``finetuned:<dir>``: a backbone whose image tower is the scene encoder E_s of a ``marvl finetune`` run.
 
 The folder holds ``model.safetensors`` (E_s, E_v and the decoder) and ``config.json`` (written last, so
-its presence means the run finished; it records the base backbone and the weights' sha256). Texts go
+its presence means the run finished; it records the base backbone and the weights' sha256, and carries
+``config_sha256``, the sha256 of everything else in it, so an edited config is refused like edited
+weights). Texts go
 through the base backbone's own, unchanged text tower; images through E_s, preprocessed exactly as in
 training. Reward settings: the registry's ``by_backbone`` entry of the base backbone applies (see
 ``reward_key``), e.g. ``mini``'s stage threshold for a fine-tuned ``mini``.
@@ -9,6 +11,7 @@ training. Reward settings: the registry's ``by_backbone`` entry of the base back
 
 from __future__ import annotations
 
+import hashlib
 import json
 from pathlib import Path
 from typing import Any
@@ -21,6 +24,13 @@ from .spec import BackboneSpec, get_encoder, register_backbone_kind
 FORMAT = "marvl-finetuned"
 CONFIG_FILE = "config.json"
 WEIGHTS_FILE = "model.safetensors"
+CHECKSUM_KEY = "config_sha256"
+
+
+def config_sha256(config: dict[str, Any]) -> str:
+    """sha256 of a run's config without its own checksum entry (canonical JSON: sorted keys, no spaces)."""
+    body = {k: v for k, v in config.items() if k != CHECKSUM_KEY}
+    return hashlib.sha256(json.dumps(body, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
 
 
 def read_finetuned_dir(folder: Path) -> dict[str, Any]:
@@ -37,8 +47,19 @@ def read_finetuned_dir(folder: Path) -> dict[str, Any]:
         config = json.loads(cfg_path.read_text())
     except json.JSONDecodeError as e:
         raise BackboneError(f"{what}: {cfg_path} is not valid JSON ({e})") from None
-    if config.get("format") != FORMAT:
-        raise BackboneError(f"{what}: {cfg_path} is not a `marvl finetune` config (format {config.get('format')!r})")
+    if not isinstance(config, dict) or config.get("format") != FORMAT:
+        got = config.get("format") if isinstance(config, dict) else type(config).__name__
+        raise BackboneError(f"{what}: {cfg_path} is not a `marvl finetune` config (format {got!r})")
+    if CHECKSUM_KEY not in config:
+        raise BackboneError(
+            f"{what}: {cfg_path} has no {CHECKSUM_KEY} (written by an older `marvl finetune`, or edited); "
+            f"re-run `marvl finetune ... --out {folder} --overwrite`"
+        )
+    if config_sha256(config) != config[CHECKSUM_KEY]:
+        raise BackboneError(
+            f"{what}: {cfg_path} does not match its {CHECKSUM_KEY} (edited after the run, e.g. its base_backbone); "
+            f"restore it or re-run `marvl finetune ... --out {folder} --overwrite`"
+        )
     if not weights.is_file():
         raise BackboneUnavailable(f"{what}: {weights} is missing; re-run `marvl finetune ... --overwrite`")
     from .mini import file_sha256
@@ -59,7 +80,7 @@ class FinetunedEncoder(Encoder):
 
         path = Path(folder).expanduser().resolve()
         config = read_finetuned_dir(path)
-        base = get_encoder(config["base_backbone"], device=device, precision=precision)
+        base = get_encoder(_canonical_base(config["base_backbone"]), device=device, precision=precision)
         super().__init__(spec=spec or f"finetuned:{path}", embed_dim=base.embed_dim, device=device, precision=precision)
         self.base, self.config, self.folder = base, config, path
         tower, info = image_tower(base)
@@ -70,7 +91,7 @@ class FinetunedEncoder(Encoder):
         except RuntimeError as e:
             raise BackboneError(f"finetuned:{path}: its scene encoder does not fit {base.spec!r}: {e}") from None
         self.tower = tower.to(device).eval().requires_grad_(False)
-        self.input_size = info.input_size
+        self.input_size = self._side = int(info.input_size)
         self._torch, self._to_input = torch, frames_to_input
         self._dtype = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}[self.precision]
 
@@ -81,7 +102,7 @@ class FinetunedEncoder(Encoder):
 
     def _encode_image_batch(self, images: np.ndarray) -> np.ndarray:
         torch = self._torch
-        x = self._to_input(images, self.input_size).to(self.device)
+        x = self._to_input(images, self._side).to(self.device)
         dev = "cuda" if self.device.startswith("cuda") else "cpu"
         with torch.inference_mode(), torch.autocast(dev, dtype=self._dtype or torch.bfloat16,
                                                     enabled=self._dtype is not None):  # fmt: skip
@@ -90,6 +111,15 @@ class FinetunedEncoder(Encoder):
 
     def _encode_text_batch(self, texts: list[str]) -> np.ndarray:
         return self.base._encode_text_batch(texts)
+
+
+def _canonical_base(spec: str) -> str:
+    """A ``finetuned:<dir>`` base spelled with its absolute folder, so a chain back to a folder named another
+    way (relative, ``~``) meets the same encoder-cache key and get_encoder reports the cycle."""
+    kind, sep, rest = str(spec).partition(":")
+    if kind.strip().lower() == "finetuned" and sep and rest.strip():
+        return f"finetuned:{Path(rest.strip()).expanduser().resolve()}"
+    return spec
 
 
 def build_finetuned_encoder(parsed: BackboneSpec, *, device: str, precision: str) -> FinetunedEncoder:

@@ -209,6 +209,9 @@ def _resolve_device(device: str | None) -> str:
 _CACHE: dict[tuple[str, str, str], Encoder] = {}
 _CACHE_LOCK = threading.Lock()
 _BUILD_LOCKS: dict[tuple[str, str, str], threading.Lock] = {}
+# the keys this thread is building right now, outermost first: a backbone built from another one
+# (finetuned:<dir> -> its base) that leads back to itself would otherwise wait on its own build lock forever
+_BUILDING = threading.local()
 
 
 def get_encoder(spec: str | None = None, *, device: str | None = None, precision: str | None = None) -> Encoder:
@@ -238,15 +241,27 @@ def get_encoder(spec: str | None = None, *, device: str | None = None, precision
         if key in _CACHE:
             return _CACHE[key]
         build_lock = _BUILD_LOCKS.setdefault(key, threading.Lock())
-    with build_lock:  # per-key lock: building one backbone does not block lookups of others
-        with _CACHE_LOCK:
-            if key in _CACHE:
-                return _CACHE[key]
-        encoder = _KINDS[parsed.kind].factory(parsed, device=dev, precision=prec)
-        if not isinstance(encoder, Encoder):
-            raise TypeError(f"factory for kind {parsed.kind!r} returned {type(encoder).__name__}, not an Encoder")
-        with _CACHE_LOCK:
-            _CACHE[key] = encoder
+    building: list[tuple[str, str, str]] = _BUILDING.__dict__.setdefault("keys", [])
+    if key in building:
+        chain = " -> ".join(k[0] for k in [*building[building.index(key) :], key])
+        raise BackboneError(
+            f"backbone {key[0]!r} is its own base ({chain}): a finetuned:<dir> whose config.json names itself, "
+            "or a run that leads back to it, as base_backbone; give that run its real base backbone "
+            "(re-run `marvl finetune ... --overwrite`)"
+        )
+    building.append(key)
+    try:
+        with build_lock:  # per-key lock: building one backbone does not block lookups of others
+            with _CACHE_LOCK:
+                if key in _CACHE:
+                    return _CACHE[key]
+            encoder = _KINDS[parsed.kind].factory(parsed, device=dev, precision=prec)
+            if not isinstance(encoder, Encoder):
+                raise TypeError(f"factory for kind {parsed.kind!r} returned {type(encoder).__name__}, not an Encoder")
+            with _CACHE_LOCK:
+                _CACHE[key] = encoder
+    finally:
+        building.pop()
     return encoder
 
 

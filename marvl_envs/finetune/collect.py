@@ -31,11 +31,15 @@ so most oracle scenes show the task in progress rather than its finished state. 
 seeds (0-19). Collection is deterministic: the same config gives byte-identical PNGs on one machine.
 
 The folder is written as a sibling ``DIR.partial-<random>`` and renamed into place when complete, so
-``DIR`` is either absent or a whole data set. :func:`load_multiview` reads and checks it.
+``DIR`` is either absent or a whole data set. The writer holds a lock on a file inside the partial
+folder; the next collect into ``DIR`` removes the partial folders whose lock is free (their writer was
+killed). :func:`load_multiview` reads and checks it.
 """
 
 from __future__ import annotations
 
+import fcntl
+import glob
 import hashlib
 import io
 import json
@@ -43,6 +47,7 @@ import math
 import os
 import shutil
 import tempfile
+import time
 import warnings
 import zlib
 from collections.abc import Iterator, Sequence
@@ -290,6 +295,41 @@ def _check_target(out_dir: Path, overwrite: bool) -> None:
         raise DatasetError(f"{out_dir} already holds a data set; pass --overwrite (overwrite=True) to replace it")
 
 
+_PARTIAL_LOCK = ".collect.lock"  # inside DIR.partial-*; flock-ed by the live writer, freed when it dies
+_UNLOCKED_GRACE_S = 60.0  # a partial folder without a lock file this young may be one just being created
+
+
+def _lock_partial(partial: Path) -> int:
+    fd = os.open(partial / _PARTIAL_LOCK, os.O_RDWR | os.O_CREAT, 0o644)
+    fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    return fd
+
+
+def _remove_dead_partials(out_dir: Path) -> list[Path]:
+    """Delete the ``DIR.partial-*`` folders that no living collect writes (a killed one leaves its folder)."""
+    removed = []
+    for partial in sorted(out_dir.parent.glob(f"{glob.escape(out_dir.name)}.partial-*")):
+        if not partial.is_dir():
+            continue
+        try:
+            fd = os.open(partial / _PARTIAL_LOCK, os.O_RDWR)
+        except FileNotFoundError:  # left by an older version, or being created this instant
+            if time.time() - partial.stat().st_mtime < _UNLOCKED_GRACE_S:
+                continue
+            fd = -1
+        try:
+            if fd >= 0:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)  # its writer is alive while this fails
+        except BlockingIOError:
+            continue
+        finally:
+            if fd >= 0:
+                os.close(fd)
+        shutil.rmtree(partial, ignore_errors=True)
+        removed.append(partial)
+    return removed
+
+
 def _move_into_place(partial: Path, out_dir: Path, overwrite: bool) -> None:
     _check_target(out_dir, overwrite)  # again: something may have appeared while we rendered
     if not out_dir.exists():
@@ -369,8 +409,11 @@ def collect_multiview(
     images: list[dict[str, Any]] = []
 
     out_dir.parent.mkdir(parents=True, exist_ok=True)
+    _remove_dead_partials(out_dir)
     partial = Path(tempfile.mkdtemp(dir=out_dir.parent, prefix=f"{out_dir.name}.partial-"))
+    lock = -1
     try:
+        lock = _lock_partial(partial)
         (partial / "images").mkdir()
         with (
             tqdm(total=config.n_scenes, desc="marvl collect", unit="scene", disable=not progress) as bar,
@@ -397,10 +440,14 @@ def collect_multiview(
             "images": images,
         }
         atomic_write(partial / "manifest.json", (json.dumps(manifest, indent=1) + "\n").encode())
+        (partial / _PARTIAL_LOCK).unlink()  # not part of the data set; the fresh mtime keeps cleaners off
         _move_into_place(partial, out_dir, overwrite)
     except BaseException:
         shutil.rmtree(partial, ignore_errors=True)
         raise
+    finally:
+        if lock >= 0:
+            os.close(lock)
     return out_dir
 
 
@@ -418,7 +465,7 @@ def load_multiview(path: str | os.PathLike[str]) -> MultiView:
     manifest_path = folder / "manifest.json"
     if not folder.is_dir():
         partials = sorted(folder.parent.glob(f"{folder.name}.partial-*")) if folder.parent.is_dir() else []
-        hint = f" (an interrupted collect left {partials[0].name}; delete it)" if partials else ""
+        hint = f" (an interrupted collect left {partials[0].name}; the next collect removes it)" if partials else ""
         raise _fail(folder, f"no such data set folder{hint}", recollect)
     if not manifest_path.is_file():
         raise _fail(manifest_path, "missing", f"the folder is not a complete {FORMAT} data set; {recollect}")

@@ -33,8 +33,8 @@ import torch
 
 from marvl_envs.encoders import get_encoder
 from marvl_envs.encoders.base import Encoder
+from marvl_envs.encoders.finetuned import CHECKSUM_KEY, FORMAT, config_sha256
 from marvl_envs.encoders.finetuned import CONFIG_FILE as CONFIG
-from marvl_envs.encoders.finetuned import FORMAT
 from marvl_envs.encoders.finetuned import WEIGHTS_FILE as WEIGHTS
 from marvl_envs.errors import MarvlError
 from marvl_envs.fileio import atomic_write
@@ -257,12 +257,13 @@ def finetune(
         optimizer, lambda s: lr_factor(s, total_steps, warm, config.lr, config.min_lr)
     )
     history: list[dict[str, Any]] = []
-    start_epoch = 0
+    start_epoch, seconds_before = 0, 0.0
     if isinstance(state, dict):
         model.load_state_dict(state["model"])
         optimizer.load_state_dict(state["optimizer"])
         scheduler.load_state_dict(state["scheduler"])
         history, start_epoch = state["history"], int(state["epoch"])
+        seconds_before = float(state.get("seconds", 0.0))  # the interrupted parts' training time
         log.info("resuming %s at epoch %d of %d", out, start_epoch + 1, config.total_epochs)
     meta = {
         "format": FORMAT, "version": VERSION, "config": config.to_json(), "data": {
@@ -304,13 +305,14 @@ def finetune(
         metrics = {k: v / len(batches) for k, v in sums.items()}
         record = {"epoch": epoch + 1, "stage": stage, "lambda_clip": lam, "lr": scheduler.get_last_lr()[0], **metrics}
         history.append(record)
-        _save_checkpoint(out, model, optimizer, scheduler, history, epoch + 1, meta)
+        seconds = seconds_before + time.perf_counter() - t0
+        _save_checkpoint(out, model, optimizer, scheduler, history, epoch + 1, meta, seconds)
         bar.set_postfix_str(f"stage {stage} total {metrics['total']:.4f}")
         bar.update()
         if on_epoch_end is not None:
             on_epoch_end(epoch, metrics)
     bar.close()
-    _write_final(out, model, parts, meta, history, perceptual, time.perf_counter() - t0)
+    _write_final(out, model, parts, meta, history, perceptual, seconds_before + time.perf_counter() - t0)
     return out
 
 
@@ -322,10 +324,12 @@ def _torch_bytes(obj: Any) -> bytes:
 
 
 def _save_checkpoint(
-    out: Path, model: SceneViewModel, optimizer: Any, scheduler: Any, history: list, epoch: int, meta: dict
-) -> None:
+    out: Path, model: SceneViewModel, optimizer: Any, scheduler: Any, history: list, epoch: int, meta: dict,
+    seconds: float,
+) -> None:  # fmt: skip
     state = {
         "meta_json": json.dumps(meta, sort_keys=True), "epoch": epoch, "history_json": json.dumps(history),
+        "seconds": float(seconds),  # training time so far, so a resumed run's config.json records all of it
         "model": model.state_dict(), "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
     }  # fmt: skip
     atomic_write(out / CHECKPOINT, _torch_bytes(state))
@@ -341,6 +345,12 @@ def _resume_state(out: Path, config: FinetuneConfig, data: MultiView, overwrite:
             (out / name).unlink(missing_ok=True)
         return None
     if (out / CONFIG).is_file():
+        try:
+            done = json.loads((out / CONFIG).read_text(encoding="utf-8"))
+            have = (dict(done["config"]), done["data"]["fingerprint"])
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            raise FinetuneError(f"{out / CONFIG} cannot be read ({e}); pass --overwrite to redo the run") from None
+        _refuse_other_run(out, "a finished", config, data, *have)
         return "complete"
     ckpt = out / CHECKPOINT
     if not ckpt.is_file():
@@ -357,16 +367,23 @@ def _resume_state(out: Path, config: FinetuneConfig, data: MultiView, overwrite:
         raise FinetuneError(
             f"{ckpt} cannot be read ({type(e).__name__}: {e}); delete it to start over, or pass --overwrite"
         ) from None
-    want_cfg, have_cfg = config.to_json(), dict(meta["config"])
-    if want_cfg != have_cfg or _fingerprint(data) != meta["data"]["fingerprint"]:
-        diff = [k for k in want_cfg if want_cfg[k] != have_cfg.get(k)]
-        what = ("settings " + ", ".join(diff)) if diff else "data set (different images)"
-        raise FinetuneError(
-            f"{out} holds an interrupted run with a different {what}; resume it with the same settings, "
-            "pick another --out, or pass --overwrite to start over"
-        )
+    _refuse_other_run(out, "an interrupted", config, data, dict(meta["config"]), meta["data"]["fingerprint"])
     state["history"] = json.loads(state["history_json"])
     return state
+
+
+def _refuse_other_run(out: Path, which: str, config: FinetuneConfig, data: MultiView, have_cfg: dict,
+                      fingerprint: str) -> None:  # fmt: skip
+    """Raise unless the run in ``out`` was made with ``config`` on ``data`` (so resuming or skipping it is right)."""
+    want_cfg = config.to_json()
+    if want_cfg != have_cfg or _fingerprint(data) != fingerprint:
+        diff = [k for k in want_cfg if want_cfg[k] != have_cfg.get(k)]
+        what = ("settings " + ", ".join(diff)) if diff else "data set (different images)"
+        again = "resume it" if which == "an interrupted" else "reuse it"
+        raise FinetuneError(
+            f"{out} holds {which} run with a different {what}; {again} with the same settings, "
+            "pick another --out, or pass --overwrite to start over"
+        )
 
 
 def _write_final(
@@ -394,5 +411,6 @@ def _write_final(
         "software": {"torch": torch.__version__},
         "weights_sha256": file_sha256(out / WEIGHTS),
     }  # fmt: skip
+    config[CHECKSUM_KEY] = config_sha256(config)  # an edited config (its base_backbone) is refused at load
     atomic_write(out / CONFIG, json.dumps(config, indent=1).encode())  # last: its presence marks a finished run
     (out / CHECKPOINT).unlink(missing_ok=True)  # the resume state (optimiser moments) is not needed any more

@@ -154,7 +154,8 @@ def read_calibration(path: PathArg, env_id: str | None = None) -> dict[str, Any]
     if rec.get("version") != VERSION:
         raise corrupt(f"version {rec.get('version')!r}, this code reads version {VERSION}")
     if rec.get("checksum") != _sha256({k: v for k, v in rec.items() if k != "checksum"}):
-        raise corrupt("checksum mismatch: edited or partially written")
+        raise corrupt(f"checksum mismatch: {_what_changed(rec)} after `marvl calibrate` wrote it; thresholds "
+                      "are measured, not set by hand")  # fmt: skip
     theta = rec.get("theta")
     if not isinstance(theta, list) or not theta or not all(_finite_number(t) for t in theta):
         raise corrupt(f"theta is not a non-empty list of finite numbers: {theta!r}")
@@ -166,6 +167,19 @@ def read_calibration(path: PathArg, env_id: str | None = None) -> dict[str, Any]
         raise corrupt("key_digest does not match key")
     rec["key"] = key
     return rec
+
+
+def _what_changed(rec: dict[str, Any]) -> str:
+    """Which part of a file whose checksum fails was changed, as far as the file itself can tell."""
+    if "checksum" not in rec:
+        return "its checksum entry was removed"
+    try:
+        key_intact = CalibrationKey.from_json(rec["key"]).digest() == rec.get("key_digest")
+    except (KeyError, TypeError, ValueError):
+        key_intact = False
+    if not key_intact:
+        return "its key (the setup it was made for) was edited"
+    return "its theta, n_steps, extra or created entries were edited"
 
 
 def load_calibration(

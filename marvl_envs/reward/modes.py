@@ -74,7 +74,7 @@ class RewardParams:
 
     def __post_init__(self) -> None:
         checks = {
-            "rho": math.isfinite(self.rho),
+            "rho": math.isfinite(self.rho) and self.rho >= 0,  # a negative weight would reward moving away
             "alpha": 0.0 <= self.alpha <= 1.0,
             "quantile": 0.0 < self.quantile <= 1.0,
             "kappa": math.isfinite(self.kappa) and self.kappa > 0,
@@ -83,7 +83,7 @@ class RewardParams:
             "calibration_steps": isinstance(self.calibration_steps, int) and self.calibration_steps >= 1,
         }
         expected = {
-            "rho": "a finite number",
+            "rho": "a finite number >= 0",
             "alpha": "a number in [0, 1]",
             "quantile": "a number in (0, 1]",
             "kappa": "a positive number",
@@ -111,6 +111,8 @@ def resolve_params(*layers: Mapping[str, Any]) -> RewardParams:
                 continue
             if key not in PARAM_NAMES:
                 raise unknown_choice("reward parameter", key, PARAM_NAMES)
+            if isinstance(value, bool):  # True is an int (and float(True) == 1.0): never a reward number
+                raise MarvlError(f"reward parameter {key}={value!r}: expected a number, not a bool")
             merged[key] = value
     for key in ("patience", "calibration_steps"):
         if key in merged and isinstance(merged[key], float) and merged[key].is_integer():

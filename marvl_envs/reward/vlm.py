@@ -50,6 +50,11 @@ class VlmReward:
         self._scratch: Any = None
         self.episode_goals_reached = self.n_stages
         goal_emb = self._encode_goals(goals) if goals is not None else np.zeros_like(self.text_emb)
+        if calibration == "auto":  # the file `marvl calibrate` wrote by default for exactly this setup, if any
+            from marvl_envs.calibrate import default_calibration_path
+
+            found = default_calibration_path(self.calibration_key())
+            calibration = found if found.exists() else None
         if calibration is not None:
             env_id = f"MARVL-{task.name}-{env.camera_spec.name}-v0"
             theta = load_calibration(calibration, self.calibration_key(), n_stages=self.n_stages, env_id=env_id)
@@ -79,11 +84,6 @@ class VlmReward:
         if env.camera_spec.name == "inline" and goal_mode == "fixed":
             goal_mode = "episode"  # no shipped images exist for an inline pose: render them per episode
         goals = load_fixed_goals(task, env.camera_spec) if goal_mode == "fixed" else None
-        if calibration == "auto":  # the file `marvl calibrate` writes by default, when it exists
-            from marvl_envs.calibrate import default_calibration_path
-
-            found = default_calibration_path(task.name, env.camera_spec.name, spec, env.mode.name)
-            calibration = found if found.exists() else None
         return cls(env, encoder, spec, env.mode, params, goal_mode, goals, calibration)
 
     # --- embeddings ------------------------------------------------------------------------------------------------

@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 from gymnasium import spaces
 
-from marvl_envs.errors import unknown_choice
+from marvl_envs.errors import MarvlError, unknown_choice
 from marvl_envs.registry import CameraSpec, SuiteSpec, TaskSpec
 from marvl_envs.sim.base import SimAdapter, rotate_upright
 from marvl_envs.sim.metaworld_signals import METAWORLD_SIGNALS, metaworld_signals
@@ -98,6 +98,24 @@ def _match_gl_backend() -> None:
         gl_context.GLContext = importlib.import_module(f"mujoco.{backend}").GLContext
 
 
+_DISPLAY_BACKENDS = ("glfw", "glx")  # MUJOCO_GL values that open a (hidden) window, so need a display server
+
+
+def _check_display() -> None:
+    """Refuse a windowed GL backend on a machine without a display at make, not at the first frame.
+
+    Without this, mujoco.Renderer fails inside its constructor at the first reset (and its __del__ then
+    prints "Exception ignored in Renderer.__del__"), long after the env was made.
+    """
+    backend = os.environ.get("MUJOCO_GL", "").lower().strip()
+    if backend in _DISPLAY_BACKENDS and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        raise MarvlError(
+            f"MUJOCO_GL={os.environ['MUJOCO_GL']!r} renders through a window, and this process has no display "
+            "(DISPLAY and WAYLAND_DISPLAY are unset): unset MUJOCO_GL (marvl_envs then renders headless through "
+            "EGL) or set MUJOCO_GL=egl (or osmesa) before importing marvl_envs"
+        )
+
+
 def metaworld_task_names() -> list[str]:
     return sorted(ALL_V3_ENVIRONMENTS)
 
@@ -113,6 +131,7 @@ class MetaWorldAdapter(SimAdapter):
         goal_observation: str = "hidden",
     ) -> None:
         super().__init__(task, suite, camera, image_size)
+        _check_display()
         if goal_observation not in GOAL_OBSERVATIONS:
             raise unknown_choice("goal_observation", goal_observation, GOAL_OBSERVATIONS)
         self.goal_observation = goal_observation
