@@ -349,3 +349,22 @@ def test_mujoco_gl_glfw_without_a_display_fails_at_make() -> None:
     done = run_fresh_python(code)
     assert "REFUSED MUJOCO_GL='glfw'" in done.stdout and "unset MUJOCO_GL" in done.stdout, done.stdout + done.stderr
     assert "Exception ignored" not in done.stderr, done.stderr
+
+
+def test_failed_renderer_leaves_no_del_noise() -> None:
+    code = textwrap.dedent("""\
+        import os
+        os.environ["MUJOCO_GL"] = "glfw"
+        os.environ["DISPLAY"] = ":99"  # a display that is not there: glfw opens no window, the renderer fails
+        import gymnasium as gym, marvl_envs
+        env = gym.make("MARVL-drawer-open-v0", reward="sparse", render_mode="rgb_array")
+        env.reset(seed=0)
+        try:
+            env.render()
+        except RuntimeError as exc:
+            print("FAILED", str(exc)[:60])
+        env.close()
+        """)
+    done = run_fresh_python(code)
+    assert "FAILED MuJoCo could not create an offscreen renderer" in done.stdout, done.stdout + done.stderr
+    assert "Exception ignored" not in done.stderr, done.stderr

@@ -116,6 +116,20 @@ def _check_display() -> None:
         )
 
 
+class _Renderer(mujoco.Renderer):
+    """mujoco.Renderer whose close() also works when its constructor failed half-way (no GL context).
+
+    mujoco's own close() then reads attributes that were never set, so its __del__ prints "Exception
+    ignored in Renderer.__del__" under the real error; this one frees what was made and nothing else.
+    """
+
+    def close(self) -> None:
+        for name in ("_gl_context", "_mjr_context"):
+            if not hasattr(self, name):
+                setattr(self, name, None)
+        super().close()
+
+
 def metaworld_task_names() -> list[str]:
     return sorted(ALL_V3_ENVIRONMENTS)
 
@@ -222,7 +236,7 @@ class MetaWorldAdapter(SimAdapter):
         self.env.model.vis.global_.offheight = max(self.env.model.vis.global_.offheight, height)
         try:
             _match_gl_backend()
-            return mujoco.Renderer(self.env.model, height, width)
+            return _Renderer(self.env.model, height, width)
         except Exception as exc:  # pragma: no cover - depends on the machine's GL stack
             backend = getattr(getattr(mujoco.gl_context, "GLContext", None), "__module__", None)
             raise RuntimeError(
