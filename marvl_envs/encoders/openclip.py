@@ -3,14 +3,21 @@
 A pretrained tag is loaded from the local Hugging Face cache with no network at all; when it is
 not cached we probe the hub once (~3 s timeout) and fail fast with :class:`BackboneUnavailable`
 instead of letting huggingface_hub retry for minutes.
+
+``runtime="openvino"`` (or env ``MARVL_RUNTIME=openvino``) runs the image tower through OpenVINO on
+the CPU instead of torch: same fp32 embeddings (cosine 1.000000), about 2x faster at batch 8 on the
+2-core AVX2 CPU measured in ``bench/bench_encoder_runtimes.py``; the text tower stays in torch.
 """
 
 from __future__ import annotations
 
 import contextlib
 import difflib
+import hashlib
 import logging
 import os
+import shutil
+import tempfile
 import threading
 import urllib.error
 import urllib.request
@@ -38,6 +45,102 @@ _FIXES = (
 )
 
 
+RUNTIMES = ("torch", "openvino")
+ENV_RUNTIME = "MARVL_RUNTIME"  # read by build_openclip_encoder when no runtime is given
+
+
+def check_runtime(runtime: str, device: str, precision: str) -> str:
+    """Validate ``runtime`` (what runs the image tower) for ``device`` and ``precision``; return it lower-cased."""
+    r = str(runtime).strip().lower()
+    if r not in RUNTIMES:
+        raise BackboneError(f"unknown runtime {runtime!r}; expected one of {', '.join(RUNTIMES)}")
+    if r == "openvino" and (not str(device).startswith("cpu") or precision != "fp32"):
+        raise BackboneError(
+            f"runtime 'openvino' runs the image tower in fp32 on the CPU (got device={device!r}, "
+            f"precision={precision!r}); use runtime='torch' there"
+        )
+    return r
+
+
+def _visual_size(model: torch.nn.Module) -> int:
+    side = getattr(getattr(model, "visual", None), "image_size", None)  # an int or (h, w) in open_clip
+    if not side:
+        raise BackboneError("runtime 'openvino' needs the model's image tower input size (model.visual.image_size)")
+    return int(side[0] if isinstance(side, (tuple, list)) else side)
+
+
+def _cache_root() -> str:
+    return os.environ.get("MARVL_CACHE") or os.path.join(os.path.expanduser("~"), ".cache", "marvl_envs")
+
+
+def _weights_digest(module: torch.nn.Module, *extra: str) -> str:
+    """A content hash of ``module``'s parameters and buffers (names, shapes, dtypes, values)."""
+    h = hashlib.sha256("|".join(extra).encode())
+    for name, t in module.state_dict().items():
+        t = t.detach().cpu().contiguous()
+        h.update(f"{name}:{tuple(t.shape)}:{t.dtype}".encode())
+        h.update(t.view(torch.uint8).numpy().data if t.numel() else b"")
+    return h.hexdigest()[:20]
+
+
+class OpenVinoImageTower:
+    """``model.visual`` converted to OpenVINO IR (cached under ``$MARVL_CACHE/openvino``) and compiled for the CPU.
+
+    The IR keeps fp32 weights and the compiled model runs in f32 (no bf16/fp16 hint), with the batch dimension
+    left dynamic, on ``torch.get_num_threads()`` threads. Measured ~1.5-2x faster than torch eager at batch 8 on
+    a 2-core AVX2 CPU, cosine 1.000000 to it (``bench/bench_encoder_runtimes.py``).
+    """
+
+    def __init__(self, visual: torch.nn.Module, *, image_size: int, threads: int | None = None) -> None:
+        try:
+            import openvino as ov
+        except ImportError as e:
+            raise BackboneUnavailable(
+                "runtime='openvino' needs the package 'openvino', which is not installed: "
+                "pip install 'marvl-envs[openvino]' (or use runtime='torch')"
+            ) from e
+        self.path = self._ir_path(visual, image_size, ov)
+        core = ov.Core()
+        config = {
+            "INFERENCE_NUM_THREADS": int(threads or torch.get_num_threads()),
+            "PERFORMANCE_HINT": "LATENCY",
+            "INFERENCE_PRECISION_HINT": "f32",
+        }
+        self._compiled = core.compile_model(core.read_model(self.path), "CPU", config)
+        self._request = self._compiled.create_infer_request()
+        self._lock = threading.Lock()  # one infer request: calls from several threads take turns
+
+    @staticmethod
+    def _ir_path(visual: torch.nn.Module, image_size: int, ov: Any) -> str:
+        key = _weights_digest(visual, type(visual).__name__, str(image_size), ov.__version__)
+        folder = os.path.join(_cache_root(), "openvino", f"visual-{key}")
+        path = os.path.join(folder, "visual.xml")
+        if os.path.isfile(path) and os.path.isfile(path[:-4] + ".bin"):
+            return path
+        os.makedirs(os.path.dirname(folder), exist_ok=True)
+        tmp = tempfile.mkdtemp(prefix=".visual-", dir=os.path.dirname(folder))
+        try:
+            example = (torch.zeros(2, 3, image_size, image_size),)
+            batch = torch.export.Dim("batch", min=1, max=1 << 16)
+            exported = torch.export.export(visual, example, dynamic_shapes=({0: batch},))
+            converted = ov.convert_model(exported)
+            converted.reshape({0: ov.PartialShape([-1, 3, image_size, image_size])})
+            ov.save_model(converted, os.path.join(tmp, "visual.xml"), compress_to_fp16=False)
+            try:
+                os.rename(tmp, folder)  # atomic: a reader sees the whole IR or none
+            except OSError:  # another process got there first; its IR is the same
+                if not os.path.isfile(path):
+                    raise
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
+        return path
+
+    def __call__(self, batch: torch.Tensor) -> np.ndarray:
+        with self._lock:
+            self._request.infer({0: batch.detach().cpu().numpy()})
+            return np.array(self._request.get_output_tensor(0).data, dtype=np.float32)
+
+
 class OpenClipEncoder(Encoder):
     """Wraps an open_clip model with its own eval transform and tokenizer."""
 
@@ -52,8 +155,10 @@ class OpenClipEncoder(Encoder):
         device: str = "cpu",
         precision: str = "fp32",
         max_batch: int = 64,
+        runtime: str = "torch",
     ) -> None:
         super().__init__(spec=spec, embed_dim=embed_dim, device=device, precision=precision, max_batch=max_batch)
+        self.runtime = check_runtime(runtime, self.device, self.precision)
         # Weights stay fp32; bf16/fp16 come from autocast so LayerNorm/softmax keep fp32 accuracy.
         self.model = model.to(self.device).eval().requires_grad_(False)
         self.preprocess = preprocess
@@ -61,6 +166,10 @@ class OpenClipEncoder(Encoder):
         side = getattr(getattr(model, "visual", None), "image_size", None)  # an int or (h, w) in open_clip
         self.input_size = int(side[0] if isinstance(side, (tuple, list)) else side) if side else None
         self._dtype = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}[self.precision]
+        self._image_tower: OpenVinoImageTower | None = None
+        if self.runtime == "openvino":
+            side = self.input_size or _visual_size(model)
+            self._image_tower = OpenVinoImageTower(model.visual, image_size=side)  # type: ignore[arg-type]
 
     def _autocast(self) -> Any:
         dev = "cuda" if self.device.startswith("cuda") else "cpu"
@@ -75,6 +184,8 @@ class OpenClipEncoder(Encoder):
         return torch.stack([self.preprocess(Image.fromarray(np.ascontiguousarray(f))) for f in images])
 
     def _encode_image_batch(self, images: np.ndarray) -> np.ndarray:
+        if self._image_tower is not None:
+            return self._image_tower(self.preprocess_images(images))
         batch = self.preprocess_images(images).to(self.device)
         with torch.inference_mode(), self._autocast():
             feats = self.model.encode_image(batch)  # type: ignore[operator]  # nn.Module attribute
@@ -233,9 +344,24 @@ def load_openclip(
 
 
 def build_openclip_encoder(parsed: BackboneSpec, *, device: str, precision: str) -> OpenClipEncoder:
-    """Factory for the ``openclip`` kind (see :func:`marvl_envs.encoders.get_encoder`)."""
+    """Factory for the ``openclip`` kind (see :func:`marvl_envs.encoders.get_encoder`).
+
+    The image-tower runtime comes from env ``MARVL_RUNTIME`` (``torch``, the default, or ``openvino``).
+    """
     assert parsed.arch is not None and parsed.weights is not None
+    runtime = os.environ.get(ENV_RUNTIME, "").strip() or "torch"
+    try:
+        check_runtime(runtime, device, precision)  # before the weights load: a bad value fails fast
+    except BackboneError as e:
+        raise BackboneError(f"{e} (from env {ENV_RUNTIME})") from None
     model, preprocess, tokenizer, dim = load_openclip(parsed.arch, parsed.weights)
     return OpenClipEncoder(
-        model, preprocess, tokenizer, spec=str(parsed), embed_dim=dim, device=device, precision=precision
+        model,
+        preprocess,
+        tokenizer,
+        spec=str(parsed),
+        embed_dim=dim,
+        device=device,
+        precision=precision,
+        runtime=runtime,
     )
