@@ -246,6 +246,26 @@ def test_auto_calibration_file_is_keyed_by_the_whole_setup(monkeypatch: pytest.M
             assert np.array_equal(env.unwrapped.reward_model.calibrator.theta, theta)
         finally:
             env.close()
+    with pytest.warns(UserWarning, match="no calibration file for this setup") as record:  # a third setup
+        env = gym.make(DRAWER, backbone=TINY, calibration="auto", alpha=0.3)
+    env.close()
+    assert "params.alpha: 0.8 -> 0.3" in str(record[0].message) and "params.alpha: 0.5 -> 0.3" in str(record[0].message)
+    assert env.unwrapped.reward_model.calibrator.theta is None  # online
+
+
+def test_auto_calibration_still_finds_a_file_under_the_old_name(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    from marvl_envs.calibrate import calibrate
+
+    monkeypatch.setenv("MARVL_CACHE", str(tmp_path))
+    written = calibrate(DRAWER, steps=8, backbone=TINY)
+    legacy = written.rename(written.with_name(written.name.rsplit("--", 1)[0] + ".json"))  # before the digest
+    env = gym.make(DRAWER, backbone=TINY, calibration="auto")
+    try:
+        assert np.array_equal(env.unwrapped.reward_model.calibrator.theta, json.loads(legacy.read_text())["theta"])
+    finally:
+        env.close()
 
 
 # --- data collection ----------------------------------------------------------------------------------------------

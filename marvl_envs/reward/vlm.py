@@ -51,10 +51,9 @@ class VlmReward:
         self.episode_goals_reached = self.n_stages
         goal_emb = self._encode_goals(goals) if goals is not None else np.zeros_like(self.text_emb)
         if calibration == "auto":  # the file `marvl calibrate` wrote by default for exactly this setup, if any
-            from marvl_envs.calibrate import default_calibration_path
+            from marvl_envs.calibrate import find_calibration
 
-            found = default_calibration_path(self.calibration_key())
-            calibration = found if found.exists() else None
+            calibration = find_calibration(self.calibration_key())
         if calibration is not None:
             env_id = f"MARVL-{task.name}-{env.camera_spec.name}-v0"
             theta = load_calibration(calibration, self.calibration_key(), n_stages=self.n_stages, env_id=env_id)
