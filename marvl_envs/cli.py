@@ -54,7 +54,13 @@ def cmd_list(args: argparse.Namespace) -> int:
 
 def cmd_goals(args: argparse.Namespace) -> int:
     from marvl_envs.goal_generation import generate
+    from marvl_envs.goals import cache_goals_dir, is_installed
 
+    if args.out is not None and is_installed(args.out):
+        raise MarvlError(
+            f"--out {args.out} is inside an installed package: pip owns those files and replaces them at the next "
+            f"install; leave --out out to write to {cache_goals_dir()}, where envs look for regenerated goal images"
+        )
     _register_files(args.registry)
     targets = _resolve_targets(args.target)
     tasks = list(dict.fromkeys(t for t, _ in targets))

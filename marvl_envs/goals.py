@@ -89,12 +89,13 @@ def goals_root_for(task: TaskSpec) -> Path:
         here = Path(task.source).parent
         if (here / "goals" / task.name).is_dir():
             return here / "goals"
-    if _installed(goals_dir()) and (cache_goals_dir() / task.name).is_dir():  # a source checkout: its own only
+    if is_installed(goals_dir()) and (cache_goals_dir() / task.name).is_dir():  # a source checkout: its own only
         return cache_goals_dir()
     return goals_dir()
 
 
-def _installed(path: Path) -> bool:
+def is_installed(path: Path) -> bool:
+    """Whether ``path`` lies inside an installed package (site-packages / dist-packages)."""
     return any(part in ("site-packages", "dist-packages") for part in path.resolve().parts)
 
 
@@ -104,7 +105,7 @@ def default_goals_root(task: TaskSpec) -> Path:
     is installed (a wheel's files belong to pip, and are overwritten or lost at the next install)."""
     if task.source and not catalog.is_builtin(task.source):
         return Path(task.source).parent / "goals"
-    return cache_goals_dir() if _installed(goals_dir()) else goals_dir()
+    return cache_goals_dir() if is_installed(goals_dir()) else goals_dir()
 
 
 def regenerate_hint(task: TaskSpec, camera: str | None = None) -> str:

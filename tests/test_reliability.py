@@ -354,6 +354,12 @@ def test_goals_are_never_written_into_an_installed_package(monkeypatch: pytest.M
     assert goals.goals_root_for(task) == tmp_path / "cache" / "goals"  # then the regenerated ones
 
 
+def test_cli_goals_refuses_an_out_folder_inside_an_installed_package(tmp_path: Path, capsys) -> None:
+    out = tmp_path / "lib" / "site-packages" / "marvl_envs" / "goals"
+    assert main(["goals", "reach", "--out", str(out)]) == 2
+    assert "inside an installed package" in capsys.readouterr().err and not out.exists()
+
+
 # --- rendering set-up ---------------------------------------------------------------------------------------------
 def test_mujoco_gl_glfw_without_a_display_fails_at_make() -> None:
     code = textwrap.dedent("""\
