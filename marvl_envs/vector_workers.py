@@ -389,7 +389,9 @@ class WorkerPool:
 
     def __del__(self) -> None:
         if not getattr(self, "closed", True):
-            self.close(timeout_s=1.0)
+            # an env the user never closed; at interpreter exit multiprocessing may be half torn down
+            with contextlib.suppress(Exception):
+                self.close(timeout_s=1.0)
 
 
 class RemoteSim(SimAdapter):
