@@ -115,8 +115,9 @@ def test_unknown_goal_mode_is_refused_at_make() -> None:
         ({"rho": True}, "rho=True"),
         ({"patience": True}, "patience=True"),
         ({"kappa": True}, "kappa=True"),
+        ({"alpha": np.True_}, "parameter alpha="),
     ],
-    ids=["negative-rho", "bool-rho", "bool-patience", "bool-kappa"],
+    ids=["negative-rho", "bool-rho", "bool-patience", "bool-kappa", "numpy-bool-alpha"],
 )
 def test_reward_numbers_must_be_numbers_in_range(option: dict, fragment: str) -> None:
     with pytest.raises(MarvlError, match="reward parameter") as exc:

@@ -25,6 +25,8 @@ from collections.abc import Mapping
 from dataclasses import asdict, dataclass
 from typing import Any
 
+import numpy as np
+
 from marvl_envs.errors import MarvlError, unknown_choice
 
 
@@ -111,7 +113,7 @@ def resolve_params(*layers: Mapping[str, Any]) -> RewardParams:
                 continue
             if key not in PARAM_NAMES:
                 raise unknown_choice("reward parameter", key, PARAM_NAMES)
-            if isinstance(value, bool):  # True is an int (and float(True) == 1.0): never a reward number
+            if isinstance(value, (bool, np.bool_)):  # True is an int, float(True) == 1.0: never a reward number
                 raise MarvlError(f"reward parameter {key}={value!r}: expected a number, not a bool")
             merged[key] = value
     for key in ("patience", "calibration_steps"):
