@@ -144,7 +144,7 @@ def cmd_eval_reward(args: argparse.Namespace) -> int:
     tasks = list(PAPER_TASKS) if args.tasks == ["paper"] else args.tasks
     result = evaluate_reward(
         args.backbone, tasks, args.cameras, args.seeds, args.out, calibration_steps=args.calibration_steps,
-        held_out_cameras=args.held_out_cameras,
+        held_out_cameras=args.held_out_cameras, image_size=args.image_size,
     )  # fmt: skip
     print(summary_table(result))
     print(f"wrote {args.out / 'eval.json'} and figures under {args.out}")
@@ -296,6 +296,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--held-out-cameras", nargs="+", help="cameras reported separately (e.g. the backbone's held-out)")
     p.add_argument("--seeds", nargs="+", type=int, default=[100, 101, 102], help="oracle seeds (held out)")
     p.add_argument("--calibration-steps", type=int, default=500)
+    p.add_argument("--image-size", type=int, help="render square frames of this side (default: the suite's, 224)")
     p.add_argument("--out", type=Path, default=Path("marvl-eval"))
     p.set_defaults(func=cmd_eval_reward)
 

@@ -35,20 +35,86 @@ from marvl_envs.sim.base import SimAdapter
 INVALID_ACTION_POLICIES = ("raise", "clip")
 
 
+GOAL_OBSERVATIONS = ("hidden", "visible")
+
+
 def make_adapter(
-    task: TaskSpec, camera: CameraSpec, image_size: tuple[int, int], render_quality: str, observation: str
+    task: TaskSpec,
+    camera: CameraSpec,
+    image_size: tuple[int, int],
+    render_quality: str,
+    observation: str,
+    goal_observation: str | None = None,
+    pybullet_renderer: str | None = None,
 ) -> SimAdapter:
     """The sim adapter for a task; imports its simulator only now."""
     suite = catalog.registry().suites[task.suite]
+    if goal_observation is not None and goal_observation not in GOAL_OBSERVATIONS:
+        raise unknown_choice("goal_observation", goal_observation, GOAL_OBSERVATIONS)
     if suite.backend == "metaworld":
         if observation != "flat":
             raise MarvlError(f"observation={observation!r}: Meta-World observations are its flat 39-d state only")
+        if pybullet_renderer is not None:
+            raise MarvlError(
+                f"pybullet_renderer={pybullet_renderer!r} is for Panda (PyBullet); Meta-World renders with MuJoCo "
+                "(see render_quality)"
+            )
         from marvl_envs.sim.metaworld import MetaWorldAdapter
 
-        return MetaWorldAdapter(task, suite, camera, image_size, render_quality)
+        return MetaWorldAdapter(task, suite, camera, image_size, render_quality, goal_observation or "hidden")
+    if goal_observation == "hidden":
+        raise MarvlError(
+            "goal_observation='hidden' is for Meta-World; Panda-Gym's desired goal is part of its observation "
+            "as Panda-Gym defines it (leave goal_observation unset, or 'visible')"
+        )
     from marvl_envs.sim.panda import PandaAdapter
 
-    return PandaAdapter(task, suite, camera, image_size, observation)
+    return PandaAdapter(task, suite, camera, image_size, observation, renderer=pybullet_renderer)
+
+
+MIN_IMAGE_SIDE = 16  # smaller frames carry no picture any encoder can use
+AUTO_RENDER_SCALE = 2  # "auto" renders at this multiple of the encoder's input size (see resolve_image_size)
+MAX_IMAGE_SIDE = 1024  # one 1024 px software render is already ~0.3 s; beyond it a typo is likelier than intent
+
+
+def check_image_size(image_size: Any) -> tuple[int, int] | None:
+    """``image_size`` as (height, width), or None for ``"auto"``/None; a clear error for anything else."""
+    if image_size is None or (isinstance(image_size, str) and image_size == "auto"):
+        return None
+    what = f"image_size={image_size!r}"
+    hint = f'give (height, width) or one side as whole numbers in {MIN_IMAGE_SIDE}..{MAX_IMAGE_SIDE}, or "auto"'
+    sides = [image_size, image_size] if isinstance(image_size, (int, np.integer)) else image_size
+    if isinstance(sides, (str, bytes)) or not isinstance(sides, (list, tuple, np.ndarray)) or len(sides) != 2:
+        raise MarvlError(f"{what}: {hint}")
+    out = []
+    for side in sides:
+        # bool is an int subclass and 64.7 would silently truncate: only true integers pass
+        if isinstance(side, (bool, np.bool_)) or not isinstance(side, (int, np.integer)):
+            raise MarvlError(f"{what}: {side!r} is not a whole number; {hint}")
+        if not MIN_IMAGE_SIDE <= int(side) <= MAX_IMAGE_SIDE:
+            raise MarvlError(f"{what}: {int(side)} is outside {MIN_IMAGE_SIDE}..{MAX_IMAGE_SIDE}; {hint}")
+        out.append(int(side))
+    return out[0], out[1]
+
+
+def resolve_image_size(
+    requested: tuple[int, int] | None, suite_size: tuple[int, int], encoder: Any | None
+) -> tuple[int, int]:
+    """The frame size to render: the user's, else twice the encoder's input size up to the suite's, else the suite's.
+
+    Measured with ``marvl eval-reward`` (README "Frame size"): frames rendered at ``mini``'s 64 px input lose
+    reward fidelity (thin parts alias away; marvl mean Spearman 0.83), frames rendered at 2x and downsampled
+    keep it (0.93, as 224 px does), and cost little more than 64 px on MuJoCo's geometry-bound renderer. CLIP
+    ViT-B-32 (224 px input) renders at the suite's 224, as the paper does.
+    """
+    if requested is not None:
+        return requested
+    side = getattr(encoder, "input_size", None)
+    if side:
+        return min(AUTO_RENDER_SCALE * int(side), int(suite_size[0])), min(
+            AUTO_RENDER_SCALE * int(side), int(suite_size[1])
+        )
+    return int(suite_size[0]), int(suite_size[1])
 
 
 class MarvlEnv(gym.Env):
@@ -64,7 +130,13 @@ class MarvlEnv(gym.Env):
             ...); default ``$MARVL_BACKBONE`` or the paper's CLIP.
         render_mode: ``"rgb_array"`` returns the frame the reward model sees.
         render_quality: ``full`` | ``no-msaa`` | ``fast`` (MuJoCo only; default from the registry).
+        image_size: ``(height, width)`` or one int for a square frame, each 16..MAX_IMAGE_SIDE; ``"auto"``
+            (default): VLM modes render at twice the encoder's input size, at most the suite's (``mini``: 128,
+            CLIP ViT-B-32: 224), other modes at the suite's size (224); see README "Frame size".
         observation: ``"flat"`` (default) or ``"dict"`` (Panda-Gym's own Dict form).
+        goal_observation: Meta-World: ``"hidden"`` (default; the goal position entries obs[-3:] are
+            zero, the paper's hidden-goal protocol) or ``"visible"``. Panda keeps its desired goal.
+        pybullet_renderer: Panda: ``"tiny"`` (default, from the registry) or ``"egl"`` (README "Render quality").
         terminate_on_success: end the episode at the first successful step (default False: the
             backend's episode length, as Meta-World's benchmark protocol does).
         invalid_action: non-finite actions always raise; out-of-range actions are clipped to the
@@ -92,8 +164,10 @@ class MarvlEnv(gym.Env):
         backbone: str | None = None,
         render_mode: str | None = None,
         render_quality: str | None = None,
-        image_size: tuple[int, int] | None = None,
+        image_size: tuple[int, int] | int | str | None = "auto",
         observation: str = "flat",
+        goal_observation: str | None = None,
+        pybullet_renderer: str | None = None,
         terminate_on_success: bool = False,
         invalid_action: str = "clip",
         goal_mode: str | None = None,
@@ -143,6 +217,8 @@ class MarvlEnv(gym.Env):
             render_quality=render_quality,
             image_size=image_size,
             observation=observation,
+            goal_observation=goal_observation,
+            pybullet_renderer=pybullet_renderer,
             terminate_on_success=terminate_on_success,
             invalid_action=invalid_action,
             goal_mode=goal_mode,
@@ -152,12 +228,21 @@ class MarvlEnv(gym.Env):
             id_camera=id_camera,
             **reward_params,
         )
-        height, width = image_size or suite.image_size
-        self.image_size = (int(height), int(width))
+        requested_size = check_image_size(image_size)  # before anything is built
         self.terminate_on_success = bool(terminate_on_success)
         self.invalid_action = invalid_action
         self.sim_render_quality, self.observation_form = quality, observation
+        if goal_observation is not None and goal_observation not in GOAL_OBSERVATIONS:
+            raise unknown_choice("goal_observation", goal_observation, GOAL_OBSERVATIONS)
+        self.goal_observation = goal_observation
+        self.pybullet_renderer = pybullet_renderer
         self.mode: RewardMode = get_mode(reward or reg.reward.get("mode", "marvl"))  # before building a simulator
+        encoder = None
+        if self.mode.uses_vlm:  # built first: "auto" renders at the size the encoder consumes
+            from marvl_envs.encoders import get_encoder
+
+            encoder = get_encoder(backbone, device=device, precision=precision)
+        self.image_size = resolve_image_size(requested_size, suite.image_size, encoder)
         self.sim = self._make_sim(quality, observation)
         self.observation_space = self.sim.observation_space
         self.action_space = self.sim.action_space
@@ -168,13 +253,13 @@ class MarvlEnv(gym.Env):
         if self.mode.uses_vlm:
             from marvl_envs.reward.vlm import VlmReward
 
+            assert encoder is not None
             self.reward_model = VlmReward.build(
                 env=self,
                 backbone=backbone,
+                encoder=encoder,
                 goal_mode=goal_mode or self.task_spec.goal_mode,
                 calibration=calibration,
-                device=device,
-                precision=precision,
                 overrides=reward_params,
             )
             self.params = self.reward_model.params
@@ -211,7 +296,15 @@ class MarvlEnv(gym.Env):
     def _make_sim(self, quality: str, observation: str) -> SimAdapter:
         # a hook: the worker-backed vector env (marvl_envs.vector_workers) returns a stand-in here whose
         # simulator runs in a worker process, so the main process builds no simulator of its own
-        return make_adapter(self.task_spec, self.camera_spec, self.image_size, quality, observation)
+        return make_adapter(
+            self.task_spec,
+            self.camera_spec,
+            self.image_size,
+            quality,
+            observation,
+            self.goal_observation,
+            self.pybullet_renderer,
+        )
 
     # --- gym API -----------------------------------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
@@ -342,6 +435,8 @@ _MAKE_OPTIONS = (
     "render_quality",
     "image_size",
     "observation",
+    "goal_observation",
+    "pybullet_renderer",
     "terminate_on_success",
     "invalid_action",
     "goal_mode",

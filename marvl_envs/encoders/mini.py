@@ -163,7 +163,7 @@ class MiniEncoder(Encoder):
             device=device, precision=precision,
         )  # fmt: skip
         self.weights_dir, self.config = folder, config
-        self.input_size = int(arch["input_size"])
+        self.input_size = self._side = int(arch["input_size"])
         self._torch = torch
         tower = MiniImageTower(arch)
         state = load_file(str(weights))
@@ -187,7 +187,7 @@ class MiniEncoder(Encoder):
     def _encode_image_batch(self, images: np.ndarray) -> np.ndarray:
         from marvl_envs.mini.model import resize_frames
 
-        x = resize_frames(images, self.input_size).to(self.device)
+        x = resize_frames(images, self._side).to(self.device)
         with self._torch.inference_mode(), self._autocast():
             feats = self.tower(x)
         return feats.float().cpu().numpy()

@@ -67,17 +67,15 @@ class VlmReward:
         cls,
         env: MarvlEnv,
         backbone: str | None,
+        encoder: Encoder,
         goal_mode: str,
         calibration: str | os.PathLike[str] | None,
-        device: str | None,
-        precision: str | None,
         overrides: Mapping[str, Any],
     ) -> VlmReward:
-        from marvl_envs.encoders import get_encoder, resolve_backbone
+        from marvl_envs.encoders import resolve_backbone
 
-        spec = resolve_backbone(backbone)
+        spec = resolve_backbone(backbone)  # the spec as the user named it: calibration files are keyed by it
         reg, task = catalog.registry(), env.task_spec
-        encoder = get_encoder(spec, device=device, precision=precision)
         # a derived backbone (finetuned:<dir>) takes the registry's reward settings of the backbone it came from
         params = resolve_params(*reg.reward_layers(task.name, getattr(encoder, "reward_key", spec)), overrides)
         if env.camera_spec.name == "inline" and goal_mode == "fixed":
@@ -138,8 +136,9 @@ class VlmReward:
 
             env = self.env
             self._scratch = make_adapter(
-                env.task_spec, env.camera_spec, env.image_size, env.sim_render_quality, env.observation_form
-            )
+                env.task_spec, env.camera_spec, env.image_size, env.sim_render_quality, env.observation_form,
+                pybullet_renderer=getattr(env, "pybullet_renderer", None),
+            )  # fmt: skip
         camera = self.env.camera_spec
         try:
             frames = oracle_goal_frames(self._scratch, self.env.task_spec, episode_seed, [camera])[camera.name]
