@@ -9,8 +9,8 @@ and prints vector steps/s, the ratio, and where a step's time goes (ms per vecto
 sim (backend step), render, transfer (pipes, pickling, shared-memory copies, waiting on the slower
 worker), encode (one batched forward, main process), reward (the reward pipeline and infos) and
 other (the rest of step()). With workers, sim and render are those of the slowest worker in each step.
-``--render-threads-variant`` adds a third env: the workers with llvmpipe's default thread count (one
-per core in every worker) instead of the cores/W each gets by default, to see whether that cap pays.
+``--render-threads-variant`` adds a third env: workers with llvmpipe capped at cores/W threads each
+(``LP_NUM_THREADS``) instead of its default of one per core in every worker, to see whether a cap pays.
 """
 
 from __future__ import annotations
@@ -103,7 +103,8 @@ def compare(backbone: str, args: argparse.Namespace) -> float:
     variants = []
     if args.render_threads_variant:
         saved = os.environ.get("LP_NUM_THREADS")
-        os.environ["LP_NUM_THREADS"] = str(os.cpu_count() or 1)  # read when the pool starts its workers
+        share = max(1, (os.cpu_count() or 1) // args.workers)
+        os.environ["LP_NUM_THREADS"] = str(share)  # read when the pool starts its workers
         try:
             variants.append(gym.make_vec(ENV_ID, num_workers=args.workers, **options))
         finally:
@@ -114,7 +115,8 @@ def compare(backbone: str, args: argparse.Namespace) -> float:
     rng = np.random.default_rng(0)
     try:
         runs = [Measured("num_workers=0", local), Measured(f"num_workers={args.workers}", workers)]
-        runs += [Measured(f"W={args.workers},LP={os.cpu_count()}", v) for v in variants]
+        share = max(1, (os.cpu_count() or 1) // args.workers)
+        runs += [Measured(f"W={args.workers},LP={share}", v) for v in variants]
         for run in runs:
             run.envs.reset(seed=0)
             for _ in range(2):  # warm-up: first renders make the GL contexts
@@ -146,7 +148,7 @@ def main() -> None:
     parser.add_argument("--size", type=int, default=224)
     parser.add_argument("--steps", type=int, default=20, help="steps per round")
     parser.add_argument("--rounds", type=int, default=3, help="rounds, alternating between the envs")
-    parser.add_argument("--render-threads-variant", action="store_true", help="also workers with default llvmpipe")
+    parser.add_argument("--render-threads-variant", action="store_true", help="also workers with llvmpipe capped")
     args = parser.parse_args()
     print(f"machine: {cpu_name()}, {platform.machine()}, {os.cpu_count()} CPUs; load average {os.getloadavg()}")
     ratios = {backbone: compare(backbone, args) for backbone in args.backbones}

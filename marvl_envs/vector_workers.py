@@ -197,15 +197,18 @@ def start_context() -> Any:
     return mp.get_context(method)
 
 
-def worker_environment(num_workers: int) -> dict[str, str]:
-    """Environment variables for the workers: each one's share of the cores for Mesa's llvmpipe.
+def worker_environment() -> dict[str, str]:
+    """The thread settings of this process that the workers must see, passed explicitly.
 
-    llvmpipe starts one rasterizer thread per core in every GL context; W workers would start W times
-    that. The user's LP_NUM_THREADS wins. (forkserver children see the environment of the moment the
-    forkserver started, so it is passed explicitly.)
+    forkserver children see the environment of the moment the forkserver started, not of now. Mesa's
+    llvmpipe keeps its default (one rasterizer thread per core in every worker): capping each of 2
+    workers at 1 thread made the render stage slower (201 vs 145 ms per step, bench_vector_workers.py
+    --render-threads-variant, busy 2-core machine), so only a cap the user set is passed on.
     """
-    share = max(1, (os.cpu_count() or 1) // num_workers)
-    return {"LP_NUM_THREADS": os.environ.get("LP_NUM_THREADS", str(share))}
+    return {var: os.environ[var] for var in THREAD_VARS if var in os.environ}
+
+
+THREAD_VARS = ("LP_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
 
 
 class WorkerPool:
@@ -238,7 +241,7 @@ class WorkerPool:
             context.set_forkserver_preload(["__main__", "marvl_envs.env"])
         self.connections: list[Connection] = []
         self.processes: list[Any] = []
-        environment = worker_environment(num_workers)
+        environment = worker_environment()
         try:
             for k in range(num_workers):
                 parent_end, child_end = context.Pipe(duplex=True)
