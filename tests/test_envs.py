@@ -229,8 +229,10 @@ def test_different_seeds_different_initial_observation(make_env, env_id):
     obs0, obs1 = env.reset(seed=0)[0], env.reset(seed=1)[0]
     assert not np.array_equal(obs0, obs1)
     assert np.array_equal(env.reset(seed=0)[0], obs0)
-    if backend_of(env_id) == "metaworld":  # the goal is observable (obs[-3:]), as the scripted experts need
-        assert np.allclose(obs0[-3:], env.unwrapped.sim.env._target_pos, atol=1e-6)
+    if backend_of(env_id) == "metaworld":  # the goal (obs[-3:]) is hidden by default, the paper's protocol
+        assert np.array_equal(obs0[-3:], np.zeros(3, np.float32))
+        visible = make_env(env_id, goal_observation="visible")
+        assert np.allclose(visible.reset(seed=0)[0][-3:], visible.unwrapped.sim.env._target_pos, atol=1e-6)
 
 
 @pytest.mark.expensive
