@@ -1,0 +1,108 @@
+"""Figure + table of the RL comparison from docs/rl/results.csv (written by examples/rl_comparison.py).
+
+    python examples/plot_rl.py [--results docs/rl/results.csv] [--out docs/rl/success.png] [--steps 100000]
+
+One panel per task (and camera variant), one colour per reward mode: mean success rate over seeds with a
+95% bootstrap band over seeds. Prints a markdown table (also written next to the figure as table.md):
+final success (mean over seeds at the last step every seed reached), the first evaluation step where
+the mean reaches 0.5, and how many seeds reached the budget.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+from collections import defaultdict
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+MODE_ORDER = ("sparse", "dense", "marvl", "clip", "marvl-no-cts")
+COLOURS = {"sparse": "tab:gray", "dense": "tab:green", "marvl": "tab:blue", "clip": "tab:orange",
+           "marvl-no-cts": "tab:purple"}  # fmt: skip
+
+
+def read(path: Path) -> dict[tuple[str, str], dict[str, dict[int, dict[int, float]]]]:
+    """{(task, camera): {mode: {seed: {step: success_rate}}}}."""
+    runs: dict[tuple[str, str], dict[str, dict[int, dict[int, float]]]] = defaultdict(
+        lambda: defaultdict(lambda: defaultdict(dict))
+    )
+    with path.open() as f:
+        for r in csv.DictReader(f):
+            runs[(r["task"], r["camera"])][r["mode"]][int(r["seed"])][int(r["step"])] = float(r["success_rate"])
+    return runs
+
+
+def common_curve(seeds: dict[int, dict[int, float]]) -> tuple[np.ndarray, np.ndarray]:
+    """Steps every seed has evaluated, and the (seeds, steps) success matrix on them."""
+    steps = sorted(set.intersection(*(set(s) for s in seeds.values())))
+    return np.array(steps), np.array([[curve[t] for t in steps] for curve in seeds.values()])
+
+
+def bootstrap_band(values: np.ndarray, n: int = 2000, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """95% bootstrap interval of the mean over seeds (rows), per column."""
+    rng = np.random.default_rng(seed)
+    idx = rng.integers(0, len(values), size=(n, len(values)))
+    means = values[idx].mean(axis=1)
+    return np.percentile(means, 2.5, axis=0), np.percentile(means, 97.5, axis=0)
+
+
+def label(task: str, camera: str) -> str:
+    return task if camera == "default" else f"{task} ({camera})"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--results", type=Path, default=ROOT / "docs" / "rl" / "results.csv")
+    parser.add_argument("--out", type=Path, default=ROOT / "docs" / "rl" / "success.png")
+    parser.add_argument("--steps", type=int, default=100_000, help="the budget a finished run reaches")
+    parser.add_argument("--title", default="sbx SAC (paper settings), backbone mini, Meta-World goal hidden")
+    args = parser.parse_args()
+    if not args.results.exists():
+        raise SystemExit(f"no results at {args.results}; run examples/rl_comparison.py first")
+    runs = read(args.results)
+    panels = sorted(runs, key=lambda k: (k[1] != "default", k))
+    cols = min(4, len(panels))
+    rows_n = -(-len(panels) // cols)
+    fig, axes = plt.subplots(rows_n, cols, figsize=(4.2 * cols, 3.2 * rows_n), squeeze=False)
+    table = ["| task | mode | seeds (at budget) | final success | steps to 50% |", "|---|---|---|---|---|"]
+    for ax, key in zip(axes.flat, panels, strict=False):
+        by_mode = runs[key]
+        for mode in sorted(by_mode, key=lambda m: (MODE_ORDER.index(m) if m in MODE_ORDER else 99, m)):
+            steps, values = common_curve(by_mode[mode])
+            if steps.size == 0:
+                continue
+            mean = values.mean(axis=0)
+            lo, hi = bootstrap_band(values)
+            colour = COLOURS.get(mode)
+            ax.plot(steps, mean, color=colour, label=f"{mode} ({len(values)})")
+            ax.fill_between(steps, lo, hi, color=colour, alpha=0.2)
+            reached = sum(max(curve) >= args.steps for curve in by_mode[mode].values())
+            hit = steps[np.flatnonzero(mean >= 0.5)]
+            to_half = f"{int(hit[0]):,}" if hit.size else "not reached"
+            table.append(f"| {label(*key)} | {mode} | {len(values)} ({reached}) | {mean[-1]:.2f} at {int(steps[-1]):,}"
+                         f" | {to_half} |")  # fmt: skip
+        ax.set_title(label(*key), fontsize=9)
+        ax.set_xlabel("env steps")
+        ax.set_ylabel("success rate (10 eval episodes)")
+        ax.set_ylim(-0.03, 1.03)
+        ax.legend(fontsize=7, title="mode (seeds)", title_fontsize=7)
+    for ax in list(axes.flat)[len(panels) :]:
+        ax.axis("off")
+    fig.suptitle(args.title, fontsize=10)
+    fig.tight_layout()
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(args.out, dpi=110)
+    text = "\n".join(table)
+    (args.out.parent / "table.md").write_text(text + "\n")
+    print(text)
+    print(f"wrote {args.out} and {args.out.parent / 'table.md'}")
+
+
+if __name__ == "__main__":
+    main()
