@@ -132,6 +132,13 @@ def compare(backbone: str, args: argparse.Namespace) -> float:
             print(run.row())
         ratio = (runs[1].steps / runs[1].wall) / (runs[0].steps / runs[0].wall)
         print(f"ratio num_workers={args.workers} / num_workers=0: {ratio:.2f}x (env-steps/s x{args.num_envs})")
+        # Amdahl: only sim + render run in the workers; encode and reward stay serial in this process
+        parallel = (runs[0].split["sim"] + runs[0].split["render"]) / runs[0].wall
+        ceiling = 1 / (1 - parallel + parallel / args.workers)
+        print(
+            f"sim + render are {100 * parallel:.0f}% of a num_workers=0 step: "
+            f"ceiling {ceiling:.2f}x with {args.workers} free cores"
+        )
         for run in runs[2:]:
             print(f"ratio {run.name} / num_workers=0: {(run.steps / run.wall) / (runs[0].steps / runs[0].wall):.2f}x")
         return ratio
