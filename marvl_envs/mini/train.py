@@ -60,7 +60,10 @@ class TrainConfig:
     max_shift: float = 0.08  # fraction of half the image
     jitter: float = 0.2  # brightness / contrast / saturation factors in [1 - j, 1 + j]
     threads: int = 1  # on a shared 2-core machine 2 threads ran 2-6x *slower* than 1 (thread stalls)
-    bf16: bool = True  # bf16 autocast + channels_last: ~2.5x faster on AVX512-BF16 CPUs; weights stay fp32
+    # bf16 autocast + channels_last: ~2.5x faster on CPUs with bf16 units (AVX512-BF16 / AMX), 2-4x *slower*
+    # where bf16 is emulated (measured on this project's Xeon without them and on an AMD Zen 3); None: use it
+    # only where the CPU has the units (see native_bf16). Weights stay fp32 either way.
+    bf16: bool | None = None
     log_every: int = 100
 
 
@@ -68,6 +71,16 @@ _atomic_write_bytes = atomic_write  # temp file + fsync + os.replace
 
 
 # --- targets ----------------------------------------------------------------------------------------------------
+def native_bf16() -> bool:
+    """Whether this CPU computes bf16 in hardware (Linux cpuinfo flags avx512_bf16 / amx_bf16)."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            flags = next((line.split(":", 1)[1].split() for line in f if line.startswith("flags")), [])
+    except OSError:
+        return False
+    return "avx512_bf16" in flags or "amx_bf16" in flags
+
+
 def stage_texts(tasks: list[str]) -> tuple[list[str], np.ndarray, np.ndarray]:
     """Unique texts, and per task the text indices of [baseline, l_0, ..., l_{K-1}] (padded with -1)."""
     reg = catalog.registry()
@@ -167,7 +180,8 @@ def fit(
     gen = torch.Generator().manual_seed(seed)
     rng = np.random.default_rng(seed)
     tower = MiniImageTower(arch)
-    if cfg.bf16:
+    bf16 = native_bf16() if cfg.bf16 is None else cfg.bf16
+    if bf16:
         tower = tower.to(memory_format=torch.channels_last)
     decay = [p for n, p in tower.named_parameters() if p.ndim > 1]
     no_decay = [p for n, p in tower.named_parameters() if p.ndim <= 1]
@@ -194,11 +208,11 @@ def fit(
         cursor += cfg.batch_size
         x = images[idx].permute(0, 3, 1, 2).float().div_(255.0)
         x = augment(x, cfg, gen)
-        if cfg.bf16:
+        if bf16:
             x = x.contiguous(memory_format=torch.channels_last)
         for group in opt.param_groups:
             group["lr"] = _lr_at(step, cfg)
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.bf16):
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
             feats = tower(x)
         reg, nce = losses(feats.float(), tgt[idx], cfg, sample_weight[idx] if cfg.end_weight else None)
         loss = reg + cfg.nce_weight * nce
@@ -296,6 +310,8 @@ def train_backbone(
 
     t_start = time.perf_counter()
     cfg = train_config or TrainConfig()
+    if cfg.bf16 is None:
+        cfg = replace(cfg, bf16=native_bf16())
     if quick:
         cfg = replace(cfg, steps=min(cfg.steps, 300), batch_size=64, warmup_steps=30, log_every=50)
     task_list = list(tasks) if tasks else (list(QUICK_TASKS) if quick else data_mod.training_tasks())
