@@ -81,6 +81,8 @@ def test_workers_match_in_process_across_autoresets(workers: Any) -> None:
 
 
 def test_workers_hold_the_simulators_and_no_torch(workers: Any) -> None:
+    # a sub-env's spec is what gym.make takes: the vector-only num_workers is not in it
+    assert "num_workers" not in workers.get_attr("spec")[0].kwargs
     for pid in workers.unwrapped.pool.pids:
         modules = psutil.Process(pid).memory_maps()
         paths = " ".join(m.path for m in modules)
