@@ -57,6 +57,8 @@ class SimBuild:
     image_size: tuple[int, int]
     render_quality: str
     observation: str
+    goal_observation: str | None
+    pybullet_renderer: str | None
     render_every_step: bool  # VLM reward modes need a frame after every reset and step
 
 
@@ -135,7 +137,13 @@ class _WorkerState:
         self.build_spec = spec
         for slot in slots:
             self.adapters[slot] = make_adapter(
-                task, spec.camera, spec.image_size, spec.render_quality, spec.observation
+                task,
+                spec.camera,
+                spec.image_size,
+                spec.render_quality,
+                spec.observation,
+                spec.goal_observation,
+                spec.pybullet_renderer,
             )
         first = self.adapters[slots[0]]
         return SimInfo(
@@ -472,6 +480,8 @@ class WorkerSubEnv(MarvlEnv):
             image_size=self.image_size,
             render_quality=quality,
             observation=observation,
+            goal_observation=self.goal_observation,
+            pybullet_renderer=self.pybullet_renderer,
             render_every_step=self.mode.uses_vlm,
         )
         return RemoteSim(self._pool, self._slot, spec, self._pool.build(spec))

@@ -20,9 +20,15 @@ from marvl_envs.vector_workers import RenderWorkerError
 
 ENV_ID = "MARVL-drawer-open-v0"
 # a VLM reward whose CTS gate opens after 3 steps, so frames, embeddings and rewards are really compared;
-# 5-step episodes, so 12 steps cross two autoresets
+# 5-step episodes, so 12 steps cross two autoresets; a non-default simulator option (goal_observation),
+# so an option the workers' adapters did not get shows up as different observations
 OPTIONS: dict[str, Any] = dict(
-    backbone="mini", reward="marvl", calibration_steps=3, render_mode="rgb_array", max_episode_steps=5
+    backbone="mini",
+    reward="marvl",
+    calibration_steps=3,
+    render_mode="rgb_array",
+    max_episode_steps=5,
+    goal_observation="visible",
 )
 N_ENVS, N_STEPS = 3, 12
 
