@@ -45,7 +45,8 @@ def test_calibrate_writes_a_keyed_file(cal_file):
     key = rec["key"]
     assert (key.task, key.camera, key.backbone, key.mode) == ("drawer-open", "corner2", TINY, "marvl")
     params = dict(key.params)
-    assert params["alpha"] == 0.8 and params["quantile"] == 0.97 and params["image_size"] == "128x128"  # "auto": 2x the 64 px input
+    # image_size "auto": twice the tiny tower's 64 px input
+    assert params["alpha"] == 0.8 and params["quantile"] == 0.97 and params["image_size"] == "128x128"
     assert rec["n_steps"] == STEPS and len(rec["theta"]) == 2 and all(np.isfinite(rec["theta"]))
     assert rec["extra"] == {"env_id": DRAWER, "seed": 0}
 

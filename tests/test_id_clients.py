@@ -114,7 +114,8 @@ def skrl_rollout(steps: int, **kwargs: object) -> None:
             assert obs.shape == (N, 39) and reward.shape == terminated.shape == truncated.shape == (N, 1)
             assert torch.isfinite(reward).all()
             frames = env.render()  # skrl's trainers call this every step: MarvlVectorEnv.call("render")
-            assert len(frames) == N and all(f.shape == (224, 224, 3) for f in frames)
+            side = 128 if kwargs.get("backbone") == "mini" else 224  # image_size "auto": 2x mini's 64 px input
+            assert len(frames) == N and all(f.shape == (side, side, 3) for f in frames)
     finally:
         env.close()
 
