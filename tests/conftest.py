@@ -43,6 +43,28 @@ def ids_by_suite(default_camera_only: bool = False) -> dict[str, list[str]]:
     return groups
 
 
+FULL_SWEEP = os.environ.get("MARVL_FULL_SWEEP", "") == "1"
+
+
+def sampled(items: list[str], every: int, keep: int = 8) -> list[str]:
+    """A fixed sample of an expensive per-id sweep: every ``every``-th item, or all with MARVL_FULL_SWEEP=1.
+
+    A list of at most ``keep`` items (a small suite such as Panda's 6 tasks) is kept whole. The sample is the
+    same on every run (no rotation), so a failure reproduces; CI stays under its time budget with it.
+    """
+    if FULL_SWEEP or len(items) <= keep:
+        return list(items)
+    return list(items[::every])
+
+
+def sampled_by_suite(ids: list[str], every: int) -> list[str]:
+    """:func:`sampled` within each suite, so every suite keeps ids in the sweep."""
+    groups: dict[str, list[str]] = {}
+    for env_id in ids:
+        groups.setdefault(suite_of(env_id), []).append(env_id)
+    return [i for group in groups.values() for i in sampled(group, every)]
+
+
 def one_id_per_suite() -> list[str]:
     """The first default-camera id of every suite that has tasks."""
     return [ids[0] for ids in ids_by_suite(default_camera_only=True).values()]

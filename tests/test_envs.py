@@ -14,7 +14,14 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import pytest
-from conftest import backend_of, ids_by_suite, is_default_camera, one_id_per_suite, run_fresh_python
+from conftest import (
+    backend_of,
+    ids_by_suite,
+    is_default_camera,
+    one_id_per_suite,
+    run_fresh_python,
+    sampled_by_suite,
+)
 
 import marvl_envs
 from marvl_envs import catalog
@@ -22,6 +29,10 @@ from marvl_envs.errors import MarvlError, UnknownChoiceError
 
 ALL_IDS = list(marvl_envs.ENV_IDS)
 DEFAULT_IDS = [i for i in ALL_IDS if is_default_camera(i)]
+# the per-id sweeps below run on a fixed sample (every 3rd Meta-World task, every Panda task; every 8th camera
+# variant) to keep CI under its time budget; MARVL_FULL_SWEEP=1 runs them on every id
+SWEEP_IDS = sampled_by_suite(DEFAULT_IDS, every=3)
+SWEEP_CAMERA_IDS = sampled_by_suite([i for i in ALL_IDS if not is_default_camera(i)], every=8)
 FAST_IDS = one_id_per_suite()
 DRAWER = "MARVL-drawer-open-v0"
 
@@ -153,17 +164,17 @@ def test_sb3_checker_one_per_suite(env_id):
 
 # Both checkers on all 350 Meta-World ids took ~8 min on 2 CPU cores (~1.3 s an id, mostly gymnasium's render
 # and determinism checks), and a render of every camera id another ~2.5-5 min. A camera variant differs from its
-# task's default id only in the CameraSpec its adapter renders, so: the full checkers on every default-camera id,
-# every camera id made/reset/stepped with its camera checked against the registry here, and every camera of
-# every task rendered once (one adapter per task) in test_rendering.py.
+# task's default id only in the CameraSpec its adapter renders, so: the full checkers on the sampled default-camera
+# ids (SWEEP_IDS; all with MARVL_FULL_SWEEP=1), the sampled camera ids made/reset/stepped with their camera checked
+# against the registry here, and every camera of the sampled tasks rendered once in test_rendering.py.
 @pytest.mark.expensive
-@pytest.mark.parametrize("env_id", history_params(DEFAULT_IDS))
+@pytest.mark.parametrize("env_id", history_params(SWEEP_IDS))
 def test_gym_checker_every_default_id(env_id):
     run_gym_checker(env_id)
 
 
 @pytest.mark.expensive
-@pytest.mark.parametrize("env_id", DEFAULT_IDS)
+@pytest.mark.parametrize("env_id", SWEEP_IDS)
 def test_sb3_checker_every_default_id(env_id):
     run_sb3_checker(env_id)
 
@@ -194,7 +205,7 @@ def test_camera_id_one_per_suite(env_id):
 
 
 @pytest.mark.expensive
-@pytest.mark.parametrize("env_id", [i for i in ALL_IDS if not is_default_camera(i)])
+@pytest.mark.parametrize("env_id", SWEEP_CAMERA_IDS)
 def test_camera_id_every_id(env_id):
     check_camera_id(env_id, render=False)
 
@@ -218,7 +229,7 @@ def test_same_seed_same_episode(make_env, env_id):
 
 
 @pytest.mark.expensive
-@pytest.mark.parametrize("env_id", DEFAULT_IDS)
+@pytest.mark.parametrize("env_id", SWEEP_IDS)
 def test_same_seed_same_episode_every_task(make_env, env_id):
     check_same_seed_same_episode(make_env, env_id)
 
@@ -236,9 +247,11 @@ def test_different_seeds_different_initial_observation(make_env, env_id):
 
 
 @pytest.mark.expensive
-@pytest.mark.parametrize("env_id", DEFAULT_IDS)
+@pytest.mark.parametrize("env_id", SWEEP_IDS)
 def test_different_seeds_different_initial_observation_every_task(make_env, env_id):
-    env = make_env(env_id)
+    # with the goal visible: some tasks (assembly, plate-slide, ...) randomise only the goal, which the default
+    # hidden-goal observation zeroes, so their hidden initial observations are equal by design
+    env = make_env(env_id, **({"goal_observation": "visible"} if backend_of(env_id) == "metaworld" else {}))
     assert not np.array_equal(env.reset(seed=0)[0], env.reset(seed=1)[0])
 
 
@@ -255,7 +268,7 @@ def test_seeded_reset_ignores_history(make_env, env_id):
 
 
 @pytest.mark.expensive
-@pytest.mark.parametrize("env_id", history_params(DEFAULT_IDS))
+@pytest.mark.parametrize("env_id", history_params(SWEEP_IDS))
 def test_seeded_reset_ignores_history_every_task(make_env, env_id):
     check_seeded_reset_ignores_history(make_env, env_id)
 

@@ -13,7 +13,7 @@ import os
 import gymnasium as gym
 import numpy as np
 import pytest
-from conftest import unique_name
+from conftest import sampled, unique_name
 
 import marvl_envs
 from marvl_envs import catalog
@@ -29,6 +29,7 @@ def tasks_of(backend: str) -> list[str]:
 
 MW_TASKS = tasks_of("metaworld")
 PANDA_TASKS = tasks_of("panda")
+SUITE_TASKS = {"metaworld": MW_TASKS, "panda": PANDA_TASKS}
 FAST_TASKS = list({spec.suite: name for name, spec in reversed(REG.tasks.items())}.values())[::-1]  # first per suite
 FAST_MW = "drawer-open"
 needs_panda = pytest.mark.skipif(not PANDA_TASKS, reason="no Panda-Gym task is registered")
@@ -74,8 +75,8 @@ def test_every_camera_renders_one_task_per_suite(task):
 
 
 @pytest.mark.expensive
-@pytest.mark.parametrize("task", list(REG.tasks))
-def test_every_camera_renders_every_task(task):
+@pytest.mark.parametrize("task", [t for suite in SUITE_TASKS.values() for t in sampled(suite, every=3)])
+def test_every_camera_renders_every_task(task):  # sampled: every 3rd Meta-World task, all with MARVL_FULL_SWEEP=1
     check_every_camera(task, through_ids=False)
 
 

@@ -24,6 +24,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 import pytest
+from conftest import sampled_by_suite
 
 import marvl_envs
 from marvl_envs import catalog
@@ -135,11 +136,12 @@ def test_every_mode_makes_resets_and_steps(mode, env_id):
 
 
 def sweep_ids() -> list[str]:
-    """Every task's default id + every camera of two tasks (~60 ids). MARVL_TEST_ALL_IDS=1: all 350 ids, which
+    """Every 3rd task's default id (all Panda's) + every camera of two tasks (~30 ids; every default id with
+    MARVL_FULL_SWEEP=1). MARVL_TEST_ALL_IDS=1: all 350 ids, which
     took 3.6 to 8.5 min here (0.6 to 1.4 s per id, mostly MuJoCo model + renderer creation): over the budget."""
     if os.environ.get("MARVL_TEST_ALL_IDS") == "1":
         return ALL_IDS
-    defaults = [i for i in ALL_IDS if catalog.id_target(i)[1] is None]
+    defaults = sampled_by_suite([i for i in ALL_IDS if catalog.id_target(i)[1] is None], every=3)
     extra = [i for i in ALL_IDS if catalog.id_target(i)[0] in ("drawer-open", "push") and i not in defaults]
     panda_extra = [i for i in PANDA_IDS if catalog.id_target(i)[0] == catalog.id_target(PANDA_IDS[0])[0]]
     return list(dict.fromkeys([*defaults, *extra, *panda_extra]))
