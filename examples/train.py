@@ -54,6 +54,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--image-size", type=int, help="square frame side (default: the encoder's input size)")
     parser.add_argument("--eval-every", type=int, default=5000)
     parser.add_argument("--eval-episodes", type=int, default=10)
+    parser.add_argument(
+        "--pause-at", type=int, help="stop after the checkpoint at this step; the same command without it resumes"
+    )
     parser.add_argument("--threads", type=int, default=None, help="cap every CPU thread pool (default: all cores)")
     parser.add_argument("--out", type=Path, default=Path("runs"))
     parser.add_argument("--name", help="run folder name (default: <env>-<lib>-<algo>-<reward>-<backbone>-s<seed>)")
@@ -170,6 +173,9 @@ def make_callbacks(args: argparse.Namespace, run_dir: Path) -> list[Any]:
                 self.next_eval += args.eval_every
                 self._evaluate()
                 save_checkpoint(self.model, run_dir, self.num_timesteps, time.perf_counter() - self.t0)
+                if args.pause_at is not None and self.num_timesteps >= args.pause_at:
+                    print(f"paused at step {self.num_timesteps} (checkpoint written)", flush=True)
+                    return False  # SB3 stops learning; main() writes no done.json
             return True
 
         def _evaluate(self) -> None:
@@ -272,6 +278,9 @@ def main(argv: list[str] | None = None) -> None:
             reset_num_timesteps=False,
         )
     wall = time.perf_counter() - t0
+    if model.num_timesteps < args.steps:  # paused (--pause-at): the checkpoint is what the next run resumes
+        venv.close()
+        return
     done = {"steps": int(model.num_timesteps), "wall_s_this_part": round(wall, 1),
             "steps_per_s_this_part": round((model.num_timesteps - start) / max(wall, 1e-9), 2)}  # fmt: skip
     (run_dir / DONE_FILE).write_text(json.dumps(done))
