@@ -33,18 +33,6 @@ CONFIGS = {
 WARMUP = 300  # random steps before updates start (the replay buffer needs a batch of 256)
 
 
-def median_s(fn: Any, n: int) -> float:
-    import numpy as np
-
-    fn()
-    times = []
-    for _ in range(n):
-        t = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t)
-    return float(np.median(times))
-
-
 def one(env_id: str, config: str, steps: int) -> dict[str, Any]:
     cfg = CONFIGS[config]
     if cfg["threads"]:
@@ -53,6 +41,7 @@ def one(env_id: str, config: str, steps: int) -> dict[str, Any]:
         limit_threads(cfg["threads"])
     sys.path.insert(0, str(ROOT / "examples"))
     import numpy as np
+    from bench_throughput import timed  # this script's folder is on sys.path
     from stable_baselines3.common.callbacks import BaseCallback
     from train import NET, PAPER, algorithm_class
 
@@ -91,11 +80,11 @@ def one(env_id: str, config: str, steps: int) -> dict[str, Any]:
     frame = env.sim.render()
     emb = env.reward_model.encode([frame])[0]
     parts = {
-        "sim": median_s(lambda: env.sim.step(action), 100),
-        "render": median_s(env.sim.render, 50),
-        "encode": median_s(lambda: env.reward_model.encode([frame]), 50),
-        "reward": median_s(lambda: env.reward_model.step(emb), 100),
-        "learner": median_s(lambda: model.train(gradient_steps=1, batch_size=PAPER["batch_size"]), 50),
+        "sim": timed(lambda: env.sim.step(action), 100),
+        "render": timed(env.sim.render, 50),
+        "encode": timed(lambda: env.reward_model.encode([frame]), 50),
+        "reward": timed(lambda: env.reward_model.step(emb), 100),
+        "learner": timed(lambda: model.train(gradient_steps=1, batch_size=PAPER["batch_size"]), 50),
     }
     venv.close()
     return {

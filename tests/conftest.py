@@ -9,8 +9,10 @@ import sys
 import textwrap
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import gymnasium as gym
+import numpy as np
 import pytest
 
 import marvl_envs  # imported first: it sets MUJOCO_GL before any test module imports mujoco
@@ -63,6 +65,27 @@ def sampled_by_suite(ids: list[str], every: int) -> list[str]:
     for env_id in ids:
         groups.setdefault(suite_of(env_id), []).append(env_id)
     return [i for group in groups.values() for i in sampled(group, every)]
+
+
+def assert_same(a: Any, b: Any, where: str = "") -> None:
+    """Exact equality of nested step results (dicts, sequences, arrays with their dtype, scalars; NaN == NaN)."""
+    if isinstance(a, dict):
+        assert isinstance(b, dict) and a.keys() == b.keys(), f"{where}: keys {sorted(a)} != {sorted(b)}"
+        for key in a:
+            assert_same(a[key], b[key], f"{where}[{key!r}]")
+    elif isinstance(a, (tuple, list)):
+        assert isinstance(b, (tuple, list)) and len(a) == len(b), where
+        for i, (x, y) in enumerate(zip(a, b, strict=True)):
+            assert_same(x, y, f"{where}[{i}]")
+    elif isinstance(a, np.ndarray):
+        assert isinstance(b, np.ndarray) and a.dtype == b.dtype, f"{where}: {a!r} vs {b!r}"
+        if a.dtype == object:  # infos with None entries (theta before calibration)
+            assert_same(a.tolist(), b.tolist(), where)
+        else:
+            assert np.array_equal(a, b, equal_nan=a.dtype.kind in "fc"), f"{where}: max diff {np.abs(a - b).max()}"
+    else:
+        assert type(a) is type(b), f"{where}: {type(a)} vs {type(b)}"
+        assert a == b or (a != a and b != b), f"{where}: {a!r} != {b!r}"  # a != a: NaN
 
 
 def one_id_per_suite() -> list[str]:

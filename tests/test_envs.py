@@ -15,6 +15,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 from conftest import (
+    assert_same,
     backend_of,
     ids_by_suite,
     is_default_camera,
@@ -61,24 +62,6 @@ def history_params(ids: list[str]) -> list[Any]:
             )
         params.append(pytest.param(env_id, marks=marks))
     return params
-
-
-def assert_same(a: Any, b: Any, where: str = "") -> None:
-    """Exact equality of (nested) step results; arrays by np.array_equal with matching dtype."""
-    if isinstance(a, dict):
-        assert isinstance(b, dict) and a.keys() == b.keys(), f"{where}: keys {sorted(a)} != {sorted(b)}"
-        for key in a:
-            assert_same(a[key], b[key], f"{where}[{key!r}]")
-    elif isinstance(a, (tuple, list)):
-        assert isinstance(b, (tuple, list)) and len(a) == len(b), where
-        for i, (x, y) in enumerate(zip(a, b, strict=True)):
-            assert_same(x, y, f"{where}[{i}]")
-    elif isinstance(a, np.ndarray):
-        assert isinstance(b, np.ndarray) and a.dtype == b.dtype, f"{where}: {a!r} vs {b!r}"
-        assert np.array_equal(a, b, equal_nan=True), f"{where}: max diff {np.nanmax(np.abs(a - b))}"
-    else:
-        assert type(a) is type(b), f"{where}: {type(a)} vs {type(b)}"
-        assert a == b or (a != a and b != b), f"{where}: {a!r} != {b!r}"  # a != a: NaN
 
 
 def rollout(env: gym.Env, seed: int, actions: list[np.ndarray]) -> list[Any]:

@@ -14,6 +14,7 @@ import gymnasium as gym
 import numpy as np
 import psutil
 import pytest
+from conftest import assert_same
 
 import marvl_envs  # noqa: F401 - registers the ids
 from marvl_envs.vector_workers import RenderWorkerError
@@ -31,27 +32,6 @@ OPTIONS: dict[str, Any] = dict(
     goal_observation="visible",
 )
 N_ENVS, N_STEPS = 3, 12
-
-
-def assert_same(a: Any, b: Any, where: str = "") -> None:
-    """Exact equality of nested results (dicts, sequences, arrays with their dtype, scalars)."""
-    if isinstance(a, dict):
-        assert isinstance(b, dict) and a.keys() == b.keys(), f"{where}: keys {sorted(a)} != {sorted(b)}"
-        for key in a:
-            assert_same(a[key], b[key], f"{where}[{key!r}]")
-    elif isinstance(a, (tuple, list)):
-        assert isinstance(b, (tuple, list)) and len(a) == len(b), where
-        for i, (x, y) in enumerate(zip(a, b, strict=True)):
-            assert_same(x, y, f"{where}[{i}]")
-    elif isinstance(a, np.ndarray):
-        assert isinstance(b, np.ndarray) and a.dtype == b.dtype, f"{where}: {a!r} vs {b!r}"
-        if a.dtype == object:  # infos with None entries (theta before calibration)
-            assert_same(a.tolist(), b.tolist(), where)
-        else:
-            assert np.array_equal(a, b, equal_nan=a.dtype.kind in "fc"), f"{where}: arrays differ"
-    else:
-        assert type(a) is type(b), f"{where}: {type(a)} vs {type(b)}"
-        assert a == b or (a != a and b != b), f"{where}: {a!r} != {b!r}"  # a != a: NaN
 
 
 def actions(n_steps: int, n_envs: int) -> list[np.ndarray]:
