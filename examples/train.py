@@ -57,12 +57,16 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument(
         "--pause-at", type=int, help="stop after the checkpoint at this step; the same command without it resumes"
     )
-    parser.add_argument("--threads", type=int, default=None, help="cap every CPU thread pool (default: all cores)")
+    parser.add_argument(
+        "--threads", type=int, default=1, help="cap every CPU thread pool at N (default 1; 0: the libraries' own sizes)"
+    )
     parser.add_argument("--out", type=Path, default=Path("runs"))
     parser.add_argument("--name", help="run folder name (default: <env>-<lib>-<algo>-<reward>-<backbone>-s<seed>)")
     parser.add_argument("--log-interval", type=int, default=4, help="episodes between log rows")
     parser.add_argument("--stats-window", type=int, default=100, help="episodes SB3's success rate averages over")
     args = parser.parse_args(argv)
+    if args.threads < 0:
+        parser.error("--threads must be >= 0")
     for flag in ("steps", "eval_every", "eval_episodes", "n_envs"):
         if getattr(args, flag) < 1:
             parser.error(f"--{flag.replace('_', '-')} must be >= 1")
