@@ -395,3 +395,25 @@ def test_failed_renderer_leaves_no_del_noise() -> None:
     done = run_fresh_python(code)
     assert "FAILED MuJoCo could not create an offscreen renderer" in done.stdout, done.stdout + done.stderr
     assert "Exception ignored" not in done.stderr, done.stderr
+
+
+def test_a_closed_vlm_env_is_freed_without_waiting_for_the_garbage_collector():
+    """bench/soak.py: make/close cycles grew ~10 MiB each while the env <-> reward cycle waited for a full GC."""
+    import gc
+    import weakref
+
+    from marvl_envs.env import MarvlEnv
+
+    MarvlEnv("drawer-open", backbone="tiny-random").close()  # the first make imports the simulator (warm-up)
+    env = MarvlEnv("drawer-open", backbone="tiny-random")
+    env.reset(seed=0)
+    env.step(env.action_space.sample())
+    gc.collect()
+    ref = weakref.ref(env)
+    gc.disable()
+    try:
+        env.close()
+        del env
+        assert ref() is None, "a closed env must be freed by reference counting alone"
+    finally:
+        gc.enable()

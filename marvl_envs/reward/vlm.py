@@ -159,6 +159,9 @@ class VlmReward:
         if self._scratch is not None:
             self._scratch.close()
             self._scratch = None
+        # break the env <-> reward reference cycle: a closed env is then freed at once by reference counting,
+        # not at the next full garbage collection (bench/soak.py saw ~10 MiB per make/close cycle wait for it)
+        self.env = None  # type: ignore[assignment]
 
 
 def _digest(items: Sequence[str]) -> str:
