@@ -148,6 +148,8 @@ class MarvlEnv(gym.Env):
         calibration: path of a ``marvl calibrate`` file (the CTS threshold then comes from it), or
             ``"auto"``: the file ``marvl calibrate`` wrote to its default place, if any; else online.
         device, precision: encoder placement and autocast (``fp32`` | ``bf16`` | ``fp16``).
+        runtime: what runs an openclip image tower: ``torch`` (default, or env ``MARVL_RUNTIME``) or
+            ``openvino`` (CPU, fp32; README "Benchmarks").
         **reward_params: ``rho``, ``alpha``, ``quantile``, ``kappa``, ``stage_threshold``,
             ``patience``, ``calibration_steps``.
     """
@@ -174,6 +176,7 @@ class MarvlEnv(gym.Env):
         calibration: str | os.PathLike[str] | None = None,
         device: str | None = None,
         precision: str | None = None,
+        runtime: str | None = None,
         id_camera: str | None = None,
         **reward_params: Any,
     ) -> None:
@@ -225,6 +228,7 @@ class MarvlEnv(gym.Env):
             calibration=calibration,
             device=device,
             precision=precision,
+            runtime=runtime,
             id_camera=id_camera,
             **reward_params,
         )
@@ -241,7 +245,7 @@ class MarvlEnv(gym.Env):
         if self.mode.uses_vlm:  # built first: "auto" renders at the size the encoder consumes
             from marvl_envs.encoders import get_encoder
 
-            encoder = get_encoder(backbone, device=device, precision=precision)
+            encoder = get_encoder(backbone, device=device, precision=precision, runtime=runtime)
         self.image_size = resolve_image_size(requested_size, suite.image_size, encoder)
         self.sim = self._make_sim(quality, observation)
         self.observation_space = self.sim.observation_space
@@ -443,6 +447,7 @@ _MAKE_OPTIONS = (
     "calibration",
     "device",
     "precision",
+    "runtime",
 )
 
 

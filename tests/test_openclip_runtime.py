@@ -68,3 +68,25 @@ def test_runtime_is_validated(monkeypatch) -> None:
     monkeypatch.setenv(oc.ENV_RUNTIME, "tensorrt")
     with pytest.raises(BackboneError, match="from env MARVL_RUNTIME"):
         oc.build_openclip_encoder(BackboneSpec("openclip", "ViT-B-32", "random"), device="cpu", precision="fp32")
+
+
+def test_runtime_is_a_make_option_and_part_of_the_encoder_cache_key():
+    pytest.importorskip("openvino")
+    import gymnasium as gym
+
+    import marvl_envs  # noqa: F401
+    from marvl_envs.encoders import get_encoder
+
+    torch_enc = get_encoder("tiny-random", device="cpu")
+    ov_enc = get_encoder("tiny-random", device="cpu", runtime="openvino")
+    assert ov_enc is not torch_enc and ov_enc.runtime == "openvino" and torch_enc.runtime == "torch"
+    assert get_encoder("tiny-random", device="cpu", runtime="openvino") is ov_enc  # built once
+    env = gym.make("MARVL-drawer-open-v0", backbone="tiny-random", device="cpu", runtime="openvino")
+    try:
+        assert env.unwrapped.reward_model.encoder is ov_enc
+    finally:
+        env.close()
+    with pytest.raises(BackboneError, match="openclip backbones"):
+        get_encoder("mini", device="cpu", runtime="openvino")
+    with pytest.raises(BackboneError, match="unknown runtime"):
+        get_encoder("tiny-random", device="cpu", runtime="onnx")

@@ -23,9 +23,30 @@ def load_train_module():
 def test_train_pauses_at_a_checkpoint_and_resumes_to_the_budget(tmp_path, capsys):
     pytest.importorskip("sbx")
     train = load_train_module()
-    argv = ["--env", "MARVL-reach-v0", "--reward", "sparse", "--lib", "sbx", "--steps", "300",
-            "--learning-starts", "100", "--eval-every", "100", "--eval-episodes", "1", "--out", str(tmp_path),
-            "--name", "run", "--log-interval", "1000", "--threads", "0"]  # fmt: skip (0: no global pool caps here)
+    argv = [
+        "--env",
+        "MARVL-reach-v0",
+        "--reward",
+        "sparse",
+        "--lib",
+        "sbx",
+        "--steps",
+        "300",
+        "--learning-starts",
+        "100",
+        "--eval-every",
+        "100",
+        "--eval-episodes",
+        "1",
+        "--out",
+        str(tmp_path),
+        "--name",
+        "run",
+        "--log-interval",
+        "1000",
+        "--threads",
+        "0",
+    ]  # fmt: skip (0: no global pool caps here)
     run = tmp_path / "run"
     train.main([*argv, "--pause-at", "200"])
     assert (run / "checkpoint" / "state.json").exists() and not (run / "done.json").exists()

@@ -17,6 +17,8 @@ import numpy as np
 from marvl_envs.errors import MarvlError
 
 PRECISIONS = ("fp32", "bf16", "fp16")
+RUNTIMES = ("torch", "openvino")  # what runs an openclip image tower (README "Benchmarks")
+ENV_RUNTIME = "MARVL_RUNTIME"  # the runtime when none is passed
 
 
 class BackboneError(MarvlError):
@@ -44,6 +46,19 @@ def check_precision(device: str, precision: str) -> str:
         # CPU fp16 autocast is unsupported or very slow in torch; bf16 is the CPU half-precision.
         raise BackboneError(f"precision 'fp16' needs a CUDA device (device is {device!r}); on CPU use 'bf16' or 'fp32'")
     return p
+
+
+def check_runtime(runtime: str, device: str, precision: str) -> str:
+    """Validate ``runtime`` (what runs the image tower) for ``device`` and ``precision``; return it lower-cased."""
+    r = str(runtime).strip().lower()
+    if r not in RUNTIMES:
+        raise BackboneError(f"unknown runtime {runtime!r}; expected one of {', '.join(RUNTIMES)}")
+    if r == "openvino" and (not str(device).startswith("cpu") or precision != "fp32"):
+        raise BackboneError(
+            f"runtime 'openvino' runs the image tower in fp32 on the CPU (got device={device!r}, "
+            f"precision={precision!r}); use runtime='torch' there"
+        )
+    return r
 
 
 def as_image_batch(images: np.ndarray) -> np.ndarray:

@@ -30,7 +30,7 @@ import open_clip
 import torch
 from PIL import Image
 
-from .base import BackboneError, BackboneUnavailable, Encoder
+from .base import ENV_RUNTIME, BackboneError, BackboneUnavailable, Encoder, check_runtime
 from .spec import BackboneSpec
 
 PROBE_TIMEOUT_S = 3.0
@@ -43,23 +43,6 @@ _FIXES = (
     "  (2) point at a local weights file: openclip:{arch}@/path/to/open_clip_pytorch_model.bin;\n"
     "  (3) use the offline backbone 'mini' (or 'tiny-random' for tests), e.g. MARVL_BACKBONE=mini"
 )
-
-
-RUNTIMES = ("torch", "openvino")
-ENV_RUNTIME = "MARVL_RUNTIME"  # read by build_openclip_encoder when no runtime is given
-
-
-def check_runtime(runtime: str, device: str, precision: str) -> str:
-    """Validate ``runtime`` (what runs the image tower) for ``device`` and ``precision``; return it lower-cased."""
-    r = str(runtime).strip().lower()
-    if r not in RUNTIMES:
-        raise BackboneError(f"unknown runtime {runtime!r}; expected one of {', '.join(RUNTIMES)}")
-    if r == "openvino" and (not str(device).startswith("cpu") or precision != "fp32"):
-        raise BackboneError(
-            f"runtime 'openvino' runs the image tower in fp32 on the CPU (got device={device!r}, "
-            f"precision={precision!r}); use runtime='torch' there"
-        )
-    return r
 
 
 def _visual_size(model: torch.nn.Module) -> int:
@@ -343,17 +326,20 @@ def load_openclip(
     return model, preprocess, open_clip.get_tokenizer(arch), embed_dim
 
 
-def build_openclip_encoder(parsed: BackboneSpec, *, device: str, precision: str) -> OpenClipEncoder:
+def build_openclip_encoder(
+    parsed: BackboneSpec, *, device: str, precision: str, runtime: str | None = None
+) -> OpenClipEncoder:
     """Factory for the ``openclip`` kind (see :func:`marvl_envs.encoders.get_encoder`).
 
-    The image-tower runtime comes from env ``MARVL_RUNTIME`` (``torch``, the default, or ``openvino``).
+    ``runtime``: ``torch`` (default) or ``openvino``; None reads env ``MARVL_RUNTIME``.
     """
     assert parsed.arch is not None and parsed.weights is not None
-    runtime = os.environ.get(ENV_RUNTIME, "").strip() or "torch"
+    from_env = runtime is None
+    runtime = runtime or os.environ.get(ENV_RUNTIME, "").strip() or "torch"
     try:
         check_runtime(runtime, device, precision)  # before the weights load: a bad value fails fast
     except BackboneError as e:
-        raise BackboneError(f"{e} (from env {ENV_RUNTIME})") from None
+        raise BackboneError(f"{e}{f' (from env {ENV_RUNTIME})' if from_env else ''}") from None
     model, preprocess, tokenizer, dim = load_openclip(parsed.arch, parsed.weights)
     return OpenClipEncoder(
         model,

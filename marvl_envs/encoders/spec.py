@@ -17,11 +17,12 @@ import threading
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
-from .base import BackboneError, BackboneUnavailable, Encoder, check_precision
+from .base import ENV_RUNTIME, BackboneError, BackboneUnavailable, Encoder, check_precision, check_runtime
 
 DEFAULT_BACKBONE = "openclip:ViT-B-32@laion2b_s34b_b79k"
 ENV_BACKBONE = "MARVL_BACKBONE"
 ENV_PRECISION = "MARVL_PRECISION"
+RUNTIME_KINDS = ("openclip", "tiny-random")  # open_clip image towers: their factories take runtime=
 _WEIGHT_SUFFIXES = (".pt", ".bin", ".safetensors", ".pth")
 
 
@@ -89,7 +90,7 @@ def register_backbone_kind(
 def _lazy(module: str, name: str) -> Factory:
     """A factory that imports ``module`` (torch, open_clip) only when a backbone is built."""
 
-    def factory(parsed: BackboneSpec, *, device: str, precision: str) -> Encoder:
+    def factory(parsed: BackboneSpec, *, device: str, precision: str, **options: str) -> Encoder:
         try:
             builder = getattr(importlib.import_module(module, __package__), name)
         except ModuleNotFoundError as exc:  # torch / open_clip are optional extras
@@ -97,7 +98,7 @@ def _lazy(module: str, name: str) -> Factory:
                 f"backbone {str(parsed)!r} needs the package {exc.name!r}, which is not installed: "
                 "pip install 'marvl-envs[clip]' (torch + open_clip), or choose reward='sparse'/'dense'"
             ) from exc
-        return builder(parsed, device=device, precision=precision)
+        return builder(parsed, device=device, precision=precision, **options)
 
     return factory
 
@@ -206,19 +207,23 @@ def _resolve_device(device: str | None) -> str:
     return device
 
 
-_CACHE: dict[tuple[str, str, str], Encoder] = {}
+_CACHE: dict[tuple[str, str, str, str], Encoder] = {}
 _CACHE_LOCK = threading.Lock()
-_BUILD_LOCKS: dict[tuple[str, str, str], threading.Lock] = {}
+_BUILD_LOCKS: dict[tuple[str, str, str, str], threading.Lock] = {}
 # the keys this thread is building right now, outermost first: a backbone built from another one
 # (finetuned:<dir> -> its base) that leads back to itself would otherwise wait on its own build lock forever
 _BUILDING = threading.local()
 
 
-def get_encoder(spec: str | None = None, *, device: str | None = None, precision: str | None = None) -> Encoder:
+def get_encoder(
+    spec: str | None = None, *, device: str | None = None, precision: str | None = None, runtime: str | None = None
+) -> Encoder:
     """The process-wide encoder for ``spec`` (None -> ``MARVL_BACKBONE`` or the default), built once.
 
     ``device``: default "cuda" if available else "cpu". ``precision``: "fp32" (default, or env
     ``MARVL_PRECISION``), "bf16", or "fp16" (CUDA only); half precisions run under torch.autocast.
+    ``runtime``: what runs an ``openclip`` image tower: "torch" (default, or env ``MARVL_RUNTIME``) or
+    "openvino" (CPU, fp32; README "Benchmarks"). Each (spec, device, precision, runtime) is built once.
 
     Example:
         >>> enc = get_encoder("tiny-random", device="cpu")
@@ -236,12 +241,21 @@ def get_encoder(spec: str | None = None, *, device: str | None = None, precision
     except BackboneError as e:
         src = "" if precision is not None else f" (from env {ENV_PRECISION})"
         raise BackboneError(f"{e}{src}") from None
-    key = (str(parsed), dev, prec)
+    rt_source = "" if runtime is not None else f" (from env {ENV_RUNTIME})"
+    try:
+        rt = check_runtime(runtime or os.environ.get(ENV_RUNTIME, "").strip() or "torch", dev, prec)
+    except BackboneError as e:
+        raise BackboneError(f"{e}{rt_source}") from None
+    if rt != "torch" and parsed.kind not in RUNTIME_KINDS:
+        if runtime is not None:
+            raise BackboneError(f"runtime {rt!r} is for openclip backbones; {str(parsed)!r} runs in torch only")
+        rt = "torch"  # MARVL_RUNTIME names the openclip towers' runtime; other kinds have only torch
+    key = (str(parsed), dev, prec, rt)
     with _CACHE_LOCK:
         if key in _CACHE:
             return _CACHE[key]
         build_lock = _BUILD_LOCKS.setdefault(key, threading.Lock())
-    building: list[tuple[str, str, str]] = _BUILDING.__dict__.setdefault("keys", [])
+    building: list[tuple[str, str, str, str]] = _BUILDING.__dict__.setdefault("keys", [])
     if key in building:
         chain = " -> ".join(k[0] for k in [*building[building.index(key) :], key])
         raise BackboneError(
@@ -255,7 +269,8 @@ def get_encoder(spec: str | None = None, *, device: str | None = None, precision
             with _CACHE_LOCK:
                 if key in _CACHE:
                     return _CACHE[key]
-            encoder = _KINDS[parsed.kind].factory(parsed, device=dev, precision=prec)
+            extra = {"runtime": rt} if parsed.kind in RUNTIME_KINDS else {}
+            encoder = _KINDS[parsed.kind].factory(parsed, device=dev, precision=prec, **extra)
             if not isinstance(encoder, Encoder):
                 raise TypeError(f"factory for kind {parsed.kind!r} returned {type(encoder).__name__}, not an Encoder")
             with _CACHE_LOCK:

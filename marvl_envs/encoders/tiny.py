@@ -46,14 +46,19 @@ def ensure_tiny_arch() -> None:
 class TinyRandomEncoder(OpenClipEncoder):
     """``openclip:marvl-tiny@random`` with a fixed seed, under the spec ``tiny-random``."""
 
-    def __init__(self, *, device: str = "cpu", precision: str = "fp32", seed: int = TINY_SEED) -> None:
+    def __init__(
+        self, *, device: str = "cpu", precision: str = "fp32", seed: int = TINY_SEED, runtime: str = "torch"
+    ) -> None:
         ensure_tiny_arch()
         model, preprocess, tokenizer, dim = load_openclip(TINY_ARCH, "random", seed=seed)
         super().__init__(
-            model, preprocess, tokenizer, spec=TINY_SPEC, embed_dim=dim, device=device, precision=precision
-        )
+            model, preprocess, tokenizer, spec=TINY_SPEC, embed_dim=dim, device=device, precision=precision,
+            runtime=runtime,
+        )  # fmt: skip
 
 
-def build_tiny_encoder(parsed: BackboneSpec, *, device: str, precision: str) -> TinyRandomEncoder:
+def build_tiny_encoder(
+    parsed: BackboneSpec, *, device: str, precision: str, runtime: str = "torch"
+) -> TinyRandomEncoder:
     """Factory for the ``tiny-random`` kind."""
-    return TinyRandomEncoder(device=device, precision=precision)
+    return TinyRandomEncoder(device=device, precision=precision, runtime=runtime)
