@@ -200,11 +200,17 @@ def test_shipped_weights_track_drawer_open_progress(mini):
 @pytest.mark.expensive
 def test_quick_training_end_to_end(tmp_path):
     pytest.importorskip("metaworld")
-    from marvl_envs.mini import train_backbone
+    from marvl_envs.mini.train import TrainConfig, train_backbone
 
-    out = train_backbone(tmp_path / "weights", quick=True, cache_dir=tmp_path / "cache", workers=2)
+    # the smallest run that still goes through every part: one task's rollouts collected in a spawned worker,
+    # 100 optimiser steps, weights + config written and loaded back as a backbone (~80 s on a busy 2-core CPU)
+    out = train_backbone(
+        tmp_path / "weights", quick=True, tasks=["reach"], cache_dir=tmp_path / "cache", workers=1,
+        train_config=TrainConfig(steps=100),
+    )  # fmt: skip
     cfg = json.loads((out / "config.json").read_text())
-    assert cfg["training"]["quick"] is True and cfg["data"]["counts"]["frames"] > 100
+    assert cfg["training"]["quick"] is True and cfg["data"]["counts"]["frames"] > 50
+    assert cfg["training"]["recipe"]["steps"] == 100
     clear_encoder_cache()
     enc = get_encoder(f"mini:{out}", device="cpu")
     emb = enc.encode_images(np.zeros((2, 224, 224, 3), np.uint8))
