@@ -41,6 +41,11 @@ class VlmReward:
         calibration: str | os.PathLike[str] | None,
     ) -> None:
         self.env, self.encoder, self.backbone, self.mode, self.params = env, encoder, backbone, mode, params
+        # what the calibration key reads of the env, kept here so the key still works after close()
+        self._keyed = (
+            env.task_spec, env.camera_spec, tuple(env.image_size), env.sim_render_quality,
+            getattr(env.sim, "renderer", "tiny"),  # PyBullet's renderer: EGL is another picture
+        )  # fmt: skip
         self.goal_mode, self.fixed_goals = goal_mode, goals
         task = env.task_spec
         self.texts = [s.text for s in task.stages] if mode.multi_stage else [task.instruction]
@@ -100,17 +105,16 @@ class VlmReward:
 
     def calibration_key(self) -> CalibrationKey:
         """Everything theta depends on; a file made under any other value is stale."""
-        task, camera = self.env.task_spec, self.env.camera_spec
+        task, camera, image_size, render_quality, renderer = self._keyed
         params: dict[str, Any] = {
             "alpha": self.params.alpha,
             "quantile": self.params.quantile,
             "stage_texts": _digest(self.texts + [task.baseline]),
             "camera_pose": _digest([repr(sorted(camera.pose_dict().items()))]),
-            "image_size": "x".join(map(str, self.env.image_size)),
-            "render_quality": self.env.sim_render_quality,
+            "image_size": "x".join(map(str, image_size)),
+            "render_quality": render_quality,
             "goal_mode": self.goal_mode,
         }
-        renderer = getattr(self.env.sim, "renderer", "tiny")  # PyBullet's renderer: EGL is another picture
         if renderer != "tiny":  # keyed only when not Tiny, so files made before the choice existed stay valid
             params["pybullet_renderer"] = renderer
         if self.fixed_goals is not None:
