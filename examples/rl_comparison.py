@@ -24,6 +24,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from marvl_envs.threads import THREAD_VARS
+
 ROOT = Path(__file__).resolve().parent.parent
 PAPER_TASKS = ("reach", "button-press-topdown", "window-close", "panda-reach")
 DEFAULT_MODES = ("sparse", "marvl", "dense")
@@ -122,9 +124,9 @@ def calibrate(args: argparse.Namespace, run: Run) -> None:
 
 
 def one_thread_env() -> dict[str, str]:
-    env = dict(os.environ)
-    env.update(OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", LP_NUM_THREADS="1")
-    return env
+    """The environment for a child process: the pools ``limit_threads`` caps, at one thread (the child's
+    imports read these variables; train.py also calls limit_threads itself)."""
+    return {**os.environ, **dict.fromkeys(THREAD_VARS, "1")}
 
 
 def merge_results(args: argparse.Namespace, runs: list[Run]) -> int:

@@ -23,6 +23,7 @@ from marvl_envs.errors import MarvlError, unknown_choice, unknown_option
 from marvl_envs.registry import (
     BACKEND_CAMERA_KINDS,
     GOAL_MODES,
+    GOAL_OBSERVATIONS,
     RENDER_QUALITIES,
     REWARD_PARAMS,
     CameraSpec,
@@ -33,9 +34,6 @@ from marvl_envs.reward.modes import RewardMode, get_mode, resolve_params
 from marvl_envs.sim.base import SimAdapter
 
 INVALID_ACTION_POLICIES = ("raise", "clip")
-
-
-GOAL_OBSERVATIONS = ("hidden", "visible")
 
 
 def make_adapter(
@@ -49,8 +47,6 @@ def make_adapter(
 ) -> SimAdapter:
     """The sim adapter for a task; imports its simulator only now."""
     suite = catalog.registry().suites[task.suite]
-    if goal_observation is not None and goal_observation not in GOAL_OBSERVATIONS:
-        raise unknown_choice("goal_observation", goal_observation, GOAL_OBSERVATIONS)
     if suite.backend == "metaworld":
         if observation != "flat":
             raise MarvlError(f"observation={observation!r}: Meta-World observations are its flat 39-d state only")
@@ -109,12 +105,12 @@ def resolve_image_size(
     """
     if requested is not None:
         return requested
+    height, width = int(suite_size[0]), int(suite_size[1])
     side = getattr(encoder, "input_size", None)
     if side:
-        return min(AUTO_RENDER_SCALE * int(side), int(suite_size[0])), min(
-            AUTO_RENDER_SCALE * int(side), int(suite_size[1])
-        )
-    return int(suite_size[0]), int(suite_size[1])
+        scaled = AUTO_RENDER_SCALE * int(side)
+        return min(scaled, height), min(scaled, width)
+    return height, width
 
 
 class MarvlEnv(gym.Env):

@@ -37,6 +37,7 @@ BACKENDS = ("metaworld", "panda")
 CAMERA_KINDS = ("named", "pose", "orbit")
 GOAL_MODES = ("fixed", "episode")
 RENDER_QUALITIES = ("full", "no-msaa", "fast")
+GOAL_OBSERVATIONS = ("hidden", "visible")  # Meta-World: is obs[-3:] (the goal position) shown
 PYBULLET_RENDERERS = ("tiny", "egl")  # README "Render quality"
 BACKEND_CAMERA_KINDS = {"metaworld": ("named", "pose"), "panda": ("orbit",)}
 BACKEND_MAX_STEPS = {"metaworld": 500}

@@ -141,7 +141,7 @@ class VlmReward:
             env = self.env
             self._scratch = make_adapter(
                 env.task_spec, env.camera_spec, env.image_size, env.sim_render_quality, env.observation_form,
-                pybullet_renderer=getattr(env, "pybullet_renderer", None),
+                pybullet_renderer=env.pybullet_renderer,
             )  # fmt: skip
         camera = self.env.camera_spec
         try:

@@ -29,7 +29,7 @@ import numpy as np
 from gymnasium import spaces
 
 from marvl_envs.errors import MarvlError, unknown_choice
-from marvl_envs.registry import CameraSpec, SuiteSpec, TaskSpec
+from marvl_envs.registry import GOAL_OBSERVATIONS, CameraSpec, SuiteSpec, TaskSpec
 from marvl_envs.sim.base import SimAdapter, rotate_upright
 from marvl_envs.sim.metaworld_signals import METAWORLD_SIGNALS, metaworld_signals
 
@@ -37,8 +37,6 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # headless; must be set before mujoco
 
 import mujoco
 from metaworld.env_dict import ALL_V3_ENVIRONMENTS
-
-GOAL_OBSERVATIONS = ("hidden", "visible")
 
 # render quality -> (MSAA samples off, shadows off, reflections off); see README "Render quality"
 RENDER_SETTINGS = {
