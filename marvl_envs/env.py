@@ -21,7 +21,6 @@ from gymnasium import spaces
 from marvl_envs import catalog
 from marvl_envs.errors import MarvlError, unknown_choice, unknown_option
 from marvl_envs.registry import (
-    BACKEND_CAMERA_KINDS,
     GOAL_MODES,
     GOAL_OBSERVATIONS,
     RENDER_QUALITIES,
@@ -31,6 +30,7 @@ from marvl_envs.registry import (
     camera_from_mapping,
 )
 from marvl_envs.reward.modes import RewardMode, get_mode, resolve_params
+from marvl_envs.sim import SimOptions, backend
 from marvl_envs.sim.base import SimAdapter
 
 INVALID_ACTION_POLICIES = ("raise", "clip")
@@ -45,27 +45,10 @@ def make_adapter(
     goal_observation: str | None = None,
     pybullet_renderer: str | None = None,
 ) -> SimAdapter:
-    """The sim adapter for a task; imports its simulator only now."""
+    """The sim adapter for a task, from the backend table; imports its simulator only now."""
     suite = catalog.registry().suites[task.suite]
-    if suite.backend == "metaworld":
-        if observation != "flat":
-            raise MarvlError(f"observation={observation!r}: Meta-World observations are its flat 39-d state only")
-        if pybullet_renderer is not None:
-            raise MarvlError(
-                f"pybullet_renderer={pybullet_renderer!r} is for Panda (PyBullet); Meta-World renders with MuJoCo "
-                "(see render_quality)"
-            )
-        from marvl_envs.sim.metaworld import MetaWorldAdapter
-
-        return MetaWorldAdapter(task, suite, camera, image_size, render_quality, goal_observation or "hidden")
-    if goal_observation == "hidden":
-        raise MarvlError(
-            "goal_observation='hidden' is for Meta-World; Panda-Gym's desired goal is part of its observation "
-            "as Panda-Gym defines it (leave goal_observation unset, or 'visible')"
-        )
-    from marvl_envs.sim.panda import PandaAdapter
-
-    return PandaAdapter(task, suite, camera, image_size, observation, renderer=pybullet_renderer)
+    options = SimOptions(render_quality, observation, goal_observation, pybullet_renderer)
+    return backend(suite.backend).build(task, suite, camera, image_size, options)
 
 
 MIN_IMAGE_SIDE = 16  # smaller frames carry no picture any encoder can use
@@ -280,11 +263,11 @@ class MarvlEnv(gym.Env):
             return reg.camera(self.task_spec.name, camera)
         if isinstance(camera, Mapping):
             spec = camera_from_mapping(suite, "inline", dict(camera), "gym.make(camera=...)")
-            backend = reg.suites[suite].backend
-            if spec.kind not in BACKEND_CAMERA_KINDS[backend]:
+            entry = backend(reg.suites[suite].backend)
+            if spec.kind not in entry.camera_kinds:
                 raise MarvlError(
-                    f"camera={dict(camera)!r}: a {spec.kind!r} pose does not exist for {backend}; give "
-                    + ("position/lookat/fovy" if backend == "metaworld" else "target/distance/yaw/pitch")
+                    f"camera={dict(camera)!r}: a {spec.kind!r} pose does not exist for {entry.name}; give "
+                    + entry.pose_keys
                 )
             return spec
         raise MarvlError(f"camera: expected a camera name or a pose dict, got {type(camera).__name__}")

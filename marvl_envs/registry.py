@@ -26,6 +26,8 @@ from typing import Any
 from marvl_envs.conditions import Condition, ConditionError
 from marvl_envs.errors import MarvlError, RegistryError, closest_first
 from marvl_envs.reward.modes import MODES, RewardParams
+from marvl_envs.sim import BACKENDS as BACKEND_TABLE
+from marvl_envs.sim import PYBULLET_RENDERERS
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -33,14 +35,12 @@ else:  # pragma: no cover - exercised on Python 3.10 only
     import tomli as tomllib
 
 SCHEMA_VERSION = 1
-BACKENDS = ("metaworld", "panda")
+BACKENDS = tuple(BACKEND_TABLE)  # the backend table (marvl_envs.sim) declares them
 CAMERA_KINDS = ("named", "pose", "orbit")
 GOAL_MODES = ("fixed", "episode")
 RENDER_QUALITIES = ("full", "no-msaa", "fast")
 GOAL_OBSERVATIONS = ("hidden", "visible")  # Meta-World: is obs[-3:] (the goal position) shown
-PYBULLET_RENDERERS = ("tiny", "egl")  # README "Render quality"
-BACKEND_CAMERA_KINDS = {"metaworld": ("named", "pose"), "panda": ("orbit",)}
-BACKEND_MAX_STEPS = {"metaworld": 500}
+BACKEND_CAMERA_KINDS = {name: b.camera_kinds for name, b in BACKEND_TABLE.items()}
 # reward parameters a registry (and make()) may set; value = expected type
 REWARD_PARAMS: dict[str, type | tuple[type, ...]] = {
     "mode": str,
@@ -182,11 +182,11 @@ class Registry:
                     )
             _check_task_signals(task, self.suites[task.suite].backend)
             steps = task.max_episode_steps or self.suites[task.suite].max_episode_steps
-            limit = BACKEND_MAX_STEPS.get(self.suites[task.suite].backend)
-            if steps is not None and limit is not None and steps > limit:
+            backend = BACKEND_TABLE[self.suites[task.suite].backend]
+            if steps is not None and backend.max_episode_steps is not None and steps > backend.max_episode_steps:
                 raise RegistryError(
                     f"{task.source}: tasks.{task.name}.max_episode_steps: {steps} is more than the backend "
-                    f"allows ({limit}: Meta-World refuses to step past its max_path_length)"
+                    f"allows ({backend.max_episode_steps}: {backend.label} refuses to step past it)"
                 )
         for suite_name, cams in self.cameras.items():
             backend = self.suites[suite_name].backend
@@ -525,20 +525,10 @@ def _check_task_signals(task: TaskSpec, backend: str) -> None:
 
 
 def backend_signals(backend: str, backend_task: str) -> frozenset[str]:
-    """Signal names a backend reports for a task (numpy-only modules: no simulator is imported)."""
-    if backend == "metaworld":
-        from marvl_envs.sim.metaworld_signals import METAWORLD_SIGNALS, METAWORLD_TASKS
-
-        if backend_task not in METAWORLD_TASKS:
-            raise ConditionError(
-                f"unknown Meta-World task {backend_task!r}; valid: {closest_first(backend_task, METAWORLD_TASKS)[:8]}"
-            )
-        return METAWORLD_SIGNALS
-    from marvl_envs.sim.panda_oracles import PANDA_GYM_IDS, PANDA_SIGNALS
-
-    by_gym_id = {gym_id: task for task, gym_id in PANDA_GYM_IDS.items()}
-    if backend_task not in by_gym_id:
+    """Signal names a backend reports for a task, from the backend table's data (no simulator is imported)."""
+    entry = BACKEND_TABLE[backend]
+    if backend_task not in entry.signals:
         raise ConditionError(
-            f"unknown Panda-Gym task {backend_task!r}; valid: {closest_first(backend_task, by_gym_id)}"
+            f"unknown {entry.label} task {backend_task!r}; valid: {closest_first(backend_task, entry.signals)[:8]}"
         )
-    return PANDA_SIGNALS[by_gym_id[backend_task]]
+    return entry.signals[backend_task]

@@ -14,6 +14,7 @@ import numpy as np
 from gymnasium import spaces
 
 from marvl_envs.registry import CameraSpec, SuiteSpec, TaskSpec
+from marvl_envs.sim import SimOptions
 
 
 class SimAdapter(ABC):
@@ -29,6 +30,13 @@ class SimAdapter(ABC):
     def __init__(self, task: TaskSpec, suite: SuiteSpec, camera: CameraSpec, image_size: tuple[int, int]) -> None:
         self.task, self.suite, self.camera = task, suite, camera
         self.image_size = image_size
+
+    @classmethod
+    @abstractmethod
+    def build(
+        cls, task: TaskSpec, suite: SuiteSpec, camera: CameraSpec, image_size: tuple[int, int], options: SimOptions
+    ) -> SimAdapter:
+        """The adapter for the make options (the backend table's ``build`` has checked they apply)."""
 
     @abstractmethod
     def reset(self, seed: int | None, fresh: bool = False) -> tuple[Any, dict[str, Any]]:

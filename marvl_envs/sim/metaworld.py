@@ -30,6 +30,7 @@ from gymnasium import spaces
 
 from marvl_envs.errors import MarvlError, unknown_choice
 from marvl_envs.registry import GOAL_OBSERVATIONS, CameraSpec, SuiteSpec, TaskSpec
+from marvl_envs.sim import SimOptions
 from marvl_envs.sim.base import SimAdapter, rotate_upright
 from marvl_envs.sim.metaworld_signals import METAWORLD_SIGNALS, metaworld_signals
 
@@ -133,6 +134,12 @@ def metaworld_task_names() -> list[str]:
 
 
 class MetaWorldAdapter(SimAdapter):
+    @classmethod
+    def build(
+        cls, task: TaskSpec, suite: SuiteSpec, camera: CameraSpec, image_size: tuple[int, int], options: SimOptions
+    ) -> MetaWorldAdapter:
+        return cls(task, suite, camera, image_size, options.render_quality, options.goal_observation or "hidden")
+
     def __init__(
         self,
         task: TaskSpec,

@@ -33,6 +33,7 @@ from gymnasium import spaces
 
 from marvl_envs.errors import MarvlError, unknown_choice
 from marvl_envs.registry import PYBULLET_RENDERERS, CameraSpec, SuiteSpec, TaskSpec
+from marvl_envs.sim import SimOptions
 from marvl_envs.sim.base import SimAdapter, rotate_upright
 from marvl_envs.sim.panda_oracles import (
     PANDA_GYM_IDS,
@@ -131,6 +132,12 @@ def _build_env(make: Callable[[], Any], egl: bool) -> tuple[Any, str]:
 
 
 class PandaAdapter(SimAdapter):
+    @classmethod
+    def build(
+        cls, task: TaskSpec, suite: SuiteSpec, camera: CameraSpec, image_size: tuple[int, int], options: SimOptions
+    ) -> PandaAdapter:
+        return cls(task, suite, camera, image_size, options.observation, renderer=options.pybullet_renderer)
+
     def __init__(
         self,
         task: TaskSpec,

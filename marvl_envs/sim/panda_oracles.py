@@ -11,13 +11,7 @@ from typing import Any
 
 import numpy as np
 
-PANDA_TASKS = ("reach", "push", "slide", "pick-and-place", "stack", "flip")
-_GYM_NAMES = ("Reach", "Push", "Slide", "PickAndPlace", "Stack", "Flip")
-PANDA_GYM_IDS: dict[str, str] = {t: f"Panda{n}-v3" for t, n in zip(PANDA_TASKS, _GYM_NAMES, strict=True)}
-_BASE = ("success", "tcp_to_obj", "obj_to_target", "obj_lift", "obj_moved", "gripper_opening", "tcp_height", "step")
-PANDA_SIGNALS: dict[str, frozenset[str]] = {t: frozenset(_BASE) for t in PANDA_TASKS}
-PANDA_SIGNALS["stack"] = frozenset((*_BASE, "tcp_to_obj2", "obj1_to_target", "obj2_to_target", "obj2_lift"))
-PANDA_SIGNALS["flip"] = frozenset((*_BASE, "obj_tilt"))
+from marvl_envs.sim import PANDA_GYM_IDS, PANDA_SIGNALS, PANDA_TASKS  # the vocabulary: the backend table
 
 PANDA_DEFAULT_STAGES: dict[str, list[tuple[str, str]]] = {
     "reach": [("move the gripper to the target", "success > 0.5")],
