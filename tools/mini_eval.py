@@ -81,8 +81,8 @@ def rollout(adapter: Any, task: Any, seed: int, cameras: list[Any]) -> dict[str,
 
 def collect(task_name: str, cameras: list[str], seeds: list[int], goal_seed: int, cache: Path | None) -> dict:
     """Rollouts + goal frames for one task (cached as 64 px frames when ``cache`` is set)."""
+    from marvl_envs.encoders.resize import resize_to_uint8
     from marvl_envs.env import make_adapter
-    from marvl_envs.mini.model import resize_to_uint8
 
     key = hashlib.sha256(json.dumps([task_name, cameras, seeds, goal_seed]).encode()).hexdigest()[:12]
     path = cache / f"{task_name}-{key}.npz" if cache else None

@@ -18,8 +18,9 @@ from typing import Any
 
 import numpy as np
 
-from .base import BackboneError, BackboneUnavailable, Encoder
+from .base import BackboneError, BackboneUnavailable
 from .spec import BackboneSpec, get_encoder, register_backbone_kind
+from .torch_base import TorchEncoder
 
 FORMAT = "marvl-finetuned"
 CONFIG_FILE = "config.json"
@@ -69,14 +70,13 @@ def read_finetuned_dir(folder: Path) -> dict[str, Any]:
     return config
 
 
-class FinetunedEncoder(Encoder):
+class FinetunedEncoder(TorchEncoder):
     """E_s for images, the base backbone's text tower for texts."""
 
     def __init__(self, folder: str, *, device: str = "cpu", precision: str = "fp32", spec: str | None = None) -> None:
-        import torch
         from safetensors.torch import load_file
 
-        from marvl_envs.finetune.towers import frames_to_input, image_tower
+        from .image_towers import frames_to_input, image_tower
 
         path = Path(folder).expanduser().resolve()
         config = read_finetuned_dir(path)
@@ -92,8 +92,7 @@ class FinetunedEncoder(Encoder):
             raise BackboneError(f"finetuned:{path}: its scene encoder does not fit {base.spec!r}: {e}") from None
         self.tower = tower.to(device).eval().requires_grad_(False)
         self.input_size = self._side = int(info.input_size)
-        self._torch, self._to_input = torch, frames_to_input
-        self._dtype = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}[self.precision]
+        self._to_input = frames_to_input
 
     @property
     def reward_key(self) -> str:
@@ -101,13 +100,7 @@ class FinetunedEncoder(Encoder):
         return self.base.spec
 
     def _encode_image_batch(self, images: np.ndarray) -> np.ndarray:
-        torch = self._torch
-        x = self._to_input(images, self._side).to(self.device)
-        dev = "cuda" if self.device.startswith("cuda") else "cpu"
-        with torch.inference_mode(), torch.autocast(dev, dtype=self._dtype or torch.bfloat16,
-                                                    enabled=self._dtype is not None):  # fmt: skip
-            feats = self.tower(x)
-        return feats.float().cpu().numpy()
+        return self._features(self.tower, self._to_input(images, self._side))
 
     def _encode_text_batch(self, texts: list[str]) -> np.ndarray:
         return self.base._encode_text_batch(texts)

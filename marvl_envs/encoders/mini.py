@@ -20,8 +20,9 @@ from typing import Any
 
 import numpy as np
 
-from .base import BackboneError, BackboneUnavailable, Encoder
+from .base import BackboneError, BackboneUnavailable
 from .spec import BackboneSpec, register_backbone_kind
+from .torch_base import TorchEncoder
 
 WEIGHTS_FILE = "model.safetensors"
 CONFIG_FILE = "config.json"
@@ -137,7 +138,7 @@ def read_weights_dir(folder: Path) -> tuple[dict[str, Any], Path]:
     return config, weights
 
 
-class MiniEncoder(Encoder):
+class MiniEncoder(TorchEncoder):
     """MiniLM texts + the trained CNN image tower, both in MiniLM's 384-d space."""
 
     def __init__(
@@ -147,11 +148,12 @@ class MiniEncoder(Encoder):
         folder = Path(weights_dir).expanduser().resolve() if weights_dir else shipped_weights_dir()
         config, weights = read_weights_dir(folder)
         try:
-            import torch
+            import torch  # noqa: F401  (checked here so a missing torch says what to install)
             from safetensors.torch import load_file
         except ImportError as exc:
             raise BackboneUnavailable(f"backbone 'mini' needs {exc.name!r}; install it with: {INSTALL_HINT}") from None
-        from marvl_envs.mini.model import MiniImageTower, check_arch
+        from .mini_tower import MiniImageTower, check_arch
+        from .resize import resize_frames
 
         arch = config.get("architecture", {})
         missing = check_arch(arch)
@@ -164,7 +166,7 @@ class MiniEncoder(Encoder):
         )  # fmt: skip
         self.weights_dir, self.config = folder, config
         self.input_size = self._side = int(arch["input_size"])
-        self._torch = torch
+        self._resize = resize_frames
         tower = MiniImageTower(arch)
         state = load_file(str(weights))
         try:
@@ -178,22 +180,12 @@ class MiniEncoder(Encoder):
         text_dim = int(dim_of())
         if text_dim != embed_dim:
             raise BackboneError(f"backbone 'mini': image tower is {embed_dim}-d but the text model is {text_dim}-d")
-        self._dtype = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}[self.precision]
-
-    def _autocast(self) -> Any:
-        dev = "cuda" if self.device.startswith("cuda") else "cpu"
-        return self._torch.autocast(dev, dtype=self._dtype or self._torch.bfloat16, enabled=self._dtype is not None)
 
     def _encode_image_batch(self, images: np.ndarray) -> np.ndarray:
-        from marvl_envs.mini.model import resize_frames
-
-        x = resize_frames(images, self._side).to(self.device)
-        with self._torch.inference_mode(), self._autocast():
-            feats = self.tower(x)
-        return feats.float().cpu().numpy()
+        return self._features(self.tower, self._resize(images, self._side))
 
     def _encode_text_batch(self, texts: list[str]) -> np.ndarray:
-        with self._torch.inference_mode():
+        with self._inference(autocast=False):  # the frozen text tower stays fp32 at every precision
             emb = self._text_model.encode(
                 texts, batch_size=len(texts), convert_to_numpy=True, normalize_embeddings=True,
                 show_progress_bar=False,

@@ -30,8 +30,9 @@ import open_clip
 import torch
 from PIL import Image
 
-from .base import ENV_RUNTIME, BackboneError, BackboneUnavailable, Encoder, check_runtime
+from .base import ENV_RUNTIME, BackboneError, BackboneUnavailable, check_runtime
 from .spec import BackboneSpec
+from .torch_base import TorchEncoder
 
 PROBE_TIMEOUT_S = 3.0
 RANDOM_SEED = 0  # "@random" weights are seeded so every process builds the same model
@@ -124,7 +125,7 @@ class OpenVinoImageTower:
             return np.array(self._request.get_output_tensor(0).data, dtype=np.float32)
 
 
-class OpenClipEncoder(Encoder):
+class OpenClipEncoder(TorchEncoder):
     """Wraps an open_clip model with its own eval transform and tokenizer."""
 
     def __init__(
@@ -142,21 +143,15 @@ class OpenClipEncoder(Encoder):
     ) -> None:
         super().__init__(spec=spec, embed_dim=embed_dim, device=device, precision=precision, max_batch=max_batch)
         self.runtime = check_runtime(runtime, self.device, self.precision)
-        # Weights stay fp32; bf16/fp16 come from autocast so LayerNorm/softmax keep fp32 accuracy.
         self.model = model.to(self.device).eval().requires_grad_(False)
         self.preprocess = preprocess
         self.tokenizer = tokenizer
         side = getattr(getattr(model, "visual", None), "image_size", None)  # an int or (h, w) in open_clip
         self.input_size = int(side[0] if isinstance(side, (tuple, list)) else side) if side else None
-        self._dtype = {"fp32": None, "bf16": torch.bfloat16, "fp16": torch.float16}[self.precision]
         self._image_tower: OpenVinoImageTower | None = None
         if self.runtime == "openvino":
             side = self.input_size or _visual_size(model)
             self._image_tower = OpenVinoImageTower(model.visual, image_size=side)  # type: ignore[arg-type]
-
-    def _autocast(self) -> Any:
-        dev = "cuda" if self.device.startswith("cuda") else "cpu"
-        return torch.autocast(dev, dtype=self._dtype or torch.bfloat16, enabled=self._dtype is not None)
 
     def preprocess_images(self, images: np.ndarray) -> torch.Tensor:
         """uint8 (N, H, W, 3) -> float (N, 3, S, S) exactly as open_clip's eval transform does it.
@@ -169,16 +164,10 @@ class OpenClipEncoder(Encoder):
     def _encode_image_batch(self, images: np.ndarray) -> np.ndarray:
         if self._image_tower is not None:
             return self._image_tower(self.preprocess_images(images))
-        batch = self.preprocess_images(images).to(self.device)
-        with torch.inference_mode(), self._autocast():
-            feats = self.model.encode_image(batch)  # type: ignore[operator]  # nn.Module attribute
-        return feats.float().cpu().numpy()
+        return self._features(self.model.encode_image, self.preprocess_images(images))  # type: ignore[arg-type]
 
     def _encode_text_batch(self, texts: list[str]) -> np.ndarray:
-        tokens = self.tokenizer(texts).to(self.device)
-        with torch.inference_mode(), self._autocast():
-            feats = self.model.encode_text(tokens)  # type: ignore[operator]
-        return feats.float().cpu().numpy()
+        return self._features(self.model.encode_text, self.tokenizer(texts))  # type: ignore[arg-type]
 
 
 def _closest(word: str, options: list[str], n: int = 8) -> str:

@@ -15,11 +15,11 @@ import numpy as np
 import torch
 
 from marvl_envs.encoders import get_encoder
+from marvl_envs.encoders.image_towers import frames_to_input, image_tower
 
 from .collect import MultiView, load_multiview
 from .model import Decoder, DecoderConfig, SceneViewModel
 from .report import write_report
-from .towers import frames_to_input, image_tower
 
 RECON_COLUMNS = 6
 

@@ -36,14 +36,14 @@ from marvl_envs.encoders.base import Encoder
 from marvl_envs.encoders.finetuned import CHECKSUM_KEY, FORMAT, config_sha256
 from marvl_envs.encoders.finetuned import CONFIG_FILE as CONFIG
 from marvl_envs.encoders.finetuned import WEIGHTS_FILE as WEIGHTS
+from marvl_envs.encoders.image_towers import TowerInfo, image_tower
+from marvl_envs.encoders.resize import resize_uint8
 from marvl_envs.errors import MarvlError
 from marvl_envs.fileio import atomic_write
-from marvl_envs.mini.model import resize_uint8
 
 from .collect import MultiView, load_multiview
 from .losses import Batch, LossWeights, Perceptual, compute_losses, loss_items, perceptual_loss
 from .model import Decoder, DecoderConfig, SceneViewModel, count_parameters
-from .towers import TowerInfo, image_tower
 
 log = logging.getLogger(__name__)
 

@@ -187,8 +187,8 @@ def _record(
 
 def collect_task(task_name: str, config: CollectConfig) -> dict[str, Any]:
     """Roll out one task (oracle + noisy oracle + random actions) and return its labelled frames."""
+    from marvl_envs.encoders.resize import resize_to_uint8
     from marvl_envs.env import make_adapter
-    from marvl_envs.mini.model import resize_to_uint8
 
     reg = catalog.registry()
     task: TaskSpec = reg.tasks[task_name]

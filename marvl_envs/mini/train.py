@@ -34,9 +34,9 @@ import torch
 import torch.nn.functional as F
 
 from marvl_envs import catalog
+from marvl_envs.encoders.mini_tower import DEFAULT_ARCH, MiniImageTower
 from marvl_envs.fileio import atomic_write
 from marvl_envs.mini import data as data_mod
-from marvl_envs.mini.model import DEFAULT_ARCH, MiniImageTower, count_parameters
 
 QUICK_TASKS = ("drawer-open", "button-press-topdown", "reach")
 EVAL_SEEDS = (100, 101, 102, 103, 104)  # held out: never collected for training; tools/mini_eval.py uses them
@@ -349,7 +349,7 @@ def train_backbone(
         "description": "all-MiniLM-L6-v2 text tower (frozen) + small CNN image tower trained into its 384-d space "
         "on scripted-oracle rollouts of the registered tasks",
         "architecture": arch,
-        "parameters": count_parameters(tower),
+        "parameters": sum(p.numel() for p in tower.parameters()),
         "input": {
             "size": arch["input_size"],
             "resize": "bilinear, antialias, uint8 (torch F.interpolate)",

@@ -1,5 +1,8 @@
 """Trainable copies of a backbone's image tower, behind one interface (imports torch).
 
+Here, not in the training package, because inference needs them too: a ``finetuned:<dir>`` encoder
+rebuilds its base backbone's tower with :func:`image_tower` and loads the fine-tuned weights into it.
+
 Scene-view decomposition initialises both the scene encoder E_s and the view encoder E_v from the
 backbone's image tower. Backbones differ in how their tower is built and preprocessed, so each kind
 gets a small wrapper that takes float frames in [0, 1] at the tower's input size and returns its
@@ -17,8 +20,8 @@ from typing import Any
 import torch
 from torch import nn
 
-from marvl_envs.encoders.base import BackboneError, Encoder
-from marvl_envs.mini.model import resize_frames
+from .base import BackboneError, Encoder
+from .resize import resize_frames
 
 TAIL_BLOCKS = 4  # the paper unfreezes the last four transformer blocks in stage 2
 
@@ -80,8 +83,8 @@ class TowerInfo:
 
 def image_tower(encoder: Encoder) -> tuple[nn.Module, TowerInfo]:
     """A fresh, trainable deep copy of ``encoder``'s image tower (the encoder itself is left untouched)."""
-    from marvl_envs.encoders.mini import MiniEncoder
-    from marvl_envs.encoders.openclip import OpenClipEncoder
+    from .mini import MiniEncoder
+    from .openclip import OpenClipEncoder
 
     module: nn.Module
     if isinstance(encoder, OpenClipEncoder):

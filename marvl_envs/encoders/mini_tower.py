@@ -1,8 +1,9 @@
-"""The ``mini`` image tower: a small CNN from frames into all-MiniLM-L6-v2's 384-d text space.
+"""The ``mini`` image tower: a small CNN from frames into all-MiniLM-L6-v2's 384-d text space (imports torch).
 
-Frames are resized to ``input_size`` (64 px) here, not by the caller, so the encoder, the data
-collector and training all share one resize (bilinear with antialias, in uint8).
-Normalisation constants are buffers of the model, so they travel with the weights.
+The encoder (``marvl_envs.encoders.mini``) and its training (``marvl_envs.training.mini``) both build
+it from here. Frames reach it through :mod:`marvl_envs.encoders.resize` at ``input_size`` (64 px), one
+resize for the encoder, the data collector and training. Normalisation constants are buffers of the
+model, so they travel with the weights.
 """
 
 from __future__ import annotations
@@ -10,9 +11,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any
 
-import numpy as np
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 DEFAULT_ARCH: dict[str, Any] = {
@@ -66,39 +65,6 @@ class MiniImageTower(nn.Module):
         h = self.features((x - mean) / std)
         pooled = torch.cat([h.mean(dim=(2, 3)), h.amax(dim=(2, 3))], dim=1)
         return self.head(pooled)
-
-
-def resize_uint8(frames: np.ndarray | torch.Tensor, size: int) -> torch.Tensor:
-    """uint8 (N, H, W, 3) frames -> uint8 (N, 3, size, size), bilinear with antialias.
-
-    Resizing in uint8 on the channels-last layout the frames already have is torch's fast path
-    (~0.1 ms per 224 px frame on one core, ~25x the float path), and its output is exactly what the
-    data collector stores, so training and inference see bit-identical inputs.
-    """
-    t = torch.as_tensor(np.ascontiguousarray(frames)) if isinstance(frames, np.ndarray) else frames
-    x = t.permute(0, 3, 1, 2)  # a channels-last view, no copy
-    if x.shape[-2:] == (size, size):
-        return x.contiguous()
-    return F.interpolate(x, size=(size, size), mode="bilinear", antialias=True, align_corners=False)
-
-
-def resize_frames(frames: np.ndarray | torch.Tensor, size: int) -> torch.Tensor:
-    """uint8 (N, H, W, 3) frames -> float (N, 3, size, size) in [0, 1], the tower's input."""
-    return resize_uint8(frames, size).float().div_(255.0)
-
-
-def resize_to_uint8(frames: np.ndarray, size: int) -> np.ndarray:
-    """What the data collector stores: the tower's input as uint8 (N, size, size, 3)."""
-    return resize_uint8(frames, size).permute(0, 2, 3, 1).contiguous().numpy()
-
-
-def count_parameters(model: nn.Module) -> int:
-    return sum(p.numel() for p in model.parameters())
-
-
-def build_tower(arch: dict[str, Any] | None = None, **overrides: Any) -> MiniImageTower:
-    merged = {**DEFAULT_ARCH, **(arch or {}), **overrides}
-    return MiniImageTower(merged)
 
 
 def check_arch(arch: dict[str, Any], required: Sequence[str] = tuple(DEFAULT_ARCH)) -> list[str]:
