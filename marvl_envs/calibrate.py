@@ -9,61 +9,14 @@ replacing the default setup's, and ``calibration="auto"`` finds only a file made
 
 from __future__ import annotations
 
-import glob
-import re
-import warnings
 from pathlib import Path
 from typing import Any
 
 from tqdm.auto import tqdm
 
-from marvl_envs import catalog
 from marvl_envs.errors import MarvlError
-from marvl_envs.reward.calibration import CalibrationKey
-
-
-def cache_dir() -> Path:
-    return catalog.cache_dir()
-
-
-def default_calibration_path(key: CalibrationKey) -> Path:
-    """Where ``marvl calibrate`` writes and ``calibration="auto"`` looks (``$MARVL_CACHE/calibration``):
-    ``<task>--<camera>--<backbone>--<mode>--<12 hex digits of the key's digest>.json``."""
-    safe = re.sub(r"[^A-Za-z0-9_.+-]+", "_", f"{key.task}--{key.camera}--{key.backbone}--{key.mode}")
-    return cache_dir() / "calibration" / f"{safe}--{key.digest()[:12]}.json"
-
-
-def find_calibration(key: CalibrationKey) -> Path | None:
-    """The file ``calibration="auto"`` uses: :func:`default_calibration_path` of ``key`` if it exists (or a file
-    under the name used before the digest was part of it, if made for ``key``). When there is none but files
-    for other setups of the same task, camera, backbone and mode exist, warn what differs: the env then
-    calibrates online, and the user may have meant to calibrate this setup."""
-    from marvl_envs.reward.calibration import CalibrationError, read_calibration
-
-    path = default_calibration_path(key)
-    if path.exists():
-        return path
-    prefix = path.name.rsplit("--", 1)[0]
-    legacy = path.with_name(f"{prefix}.json")
-    others = [legacy] if legacy.exists() else []
-    others += sorted(path.parent.glob(f"{glob.escape(prefix)}--*.json"))
-    differences = []
-    for other in others:
-        try:
-            made_for = read_calibration(other)["key"]
-        except CalibrationError:
-            continue
-        if made_for.digest() == key.digest():
-            return other
-        differences.append(f"{other.name}: {'; '.join(made_for.diff(key))}")
-    if differences:
-        warnings.warn(
-            f'calibration="auto": no calibration file for this setup in {path.parent} (files for other setups: '
-            f"{' | '.join(differences[:3])}); calibrating online. Run `marvl calibrate` with this env's options "
-            "(--option KEY=VALUE) to make one",
-            stacklevel=4,
-        )
-    return None
+from marvl_envs.reward.calibration import default_calibration_path
+from marvl_envs.reward.calibration import find_calibration as find_calibration  # where it was before
 
 
 def calibrate(

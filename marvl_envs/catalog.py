@@ -5,7 +5,6 @@ Kept apart from ``__init__`` so modules can reach the registry without import cy
 
 from __future__ import annotations
 
-import os
 import threading
 from pathlib import Path
 
@@ -31,9 +30,10 @@ def data_dir(name: str) -> Path:
 
 
 def cache_dir() -> Path:
-    """``$MARVL_CACHE``, else ``~/.cache/marvl_envs``: calibration files, and goal sets ``marvl goals`` wrote
-    for an installed package (it never writes into site-packages)."""
-    return Path(os.environ.get("MARVL_CACHE", Path.home() / ".cache" / "marvl_envs"))
+    """See :func:`marvl_envs.paths.cache_dir`."""
+    from marvl_envs.paths import cache_dir as _cache_dir
+
+    return _cache_dir()
 
 
 def is_builtin(source: str) -> bool:

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Mapping
+from dataclasses import dataclass
 from typing import Any
 
 import gymnasium as gym
@@ -19,6 +20,7 @@ import numpy as np
 from gymnasium import spaces
 
 from marvl_envs import catalog
+from marvl_envs.compose import build_encoder, build_vlm_reward, make_adapter
 from marvl_envs.errors import MarvlError, unknown_choice, unknown_option
 from marvl_envs.registry import (
     GOAL_MODES,
@@ -26,29 +28,29 @@ from marvl_envs.registry import (
     RENDER_QUALITIES,
     REWARD_PARAMS,
     CameraSpec,
-    TaskSpec,
     camera_from_mapping,
 )
 from marvl_envs.reward.modes import RewardMode, get_mode, resolve_params
+from marvl_envs.reward.vlm import FrameSetup
 from marvl_envs.sim import SimOptions, backend
 from marvl_envs.sim.base import SimAdapter
 
 INVALID_ACTION_POLICIES = ("raise", "clip")
 
 
-def make_adapter(
-    task: TaskSpec,
-    camera: CameraSpec,
-    image_size: tuple[int, int],
-    render_quality: str,
-    observation: str,
-    goal_observation: str | None = None,
-    pybullet_renderer: str | None = None,
-) -> SimAdapter:
-    """The sim adapter for a task, from the backend table; imports its simulator only now."""
-    suite = catalog.registry().suites[task.suite]
-    options = SimOptions(render_quality, observation, goal_observation, pybullet_renderer)
-    return backend(suite.backend).build(task, suite, camera, image_size, options)
+@dataclass(frozen=True)
+class SimStep:
+    """The first half of a step (simulated and rendered, no model yet): what ``finish_step`` takes."""
+
+    obs: Any
+    backend_info: dict[str, Any]
+    frame: np.ndarray | None  # None when the mode needs no frame
+
+    @property
+    def rendered(self) -> np.ndarray:
+        """The frame, for a mode that renders one (the encoder's input)."""
+        assert self.frame is not None, "this env's reward mode renders no frame"
+        return self.frame
 
 
 MIN_IMAGE_SIDE = 16  # smaller frames carry no picture any encoder can use
@@ -222,9 +224,7 @@ class MarvlEnv(gym.Env):
         self.mode: RewardMode = get_mode(reward or reg.reward.get("mode", "marvl"))  # before building a simulator
         encoder = None
         if self.mode.uses_vlm:  # built first: "auto" renders at the size the encoder consumes
-            from marvl_envs.encoders import get_encoder
-
-            encoder = get_encoder(backbone, device=device, precision=precision, runtime=runtime)
+            encoder = build_encoder(backbone, device=device, precision=precision, runtime=runtime)
         self.image_size = resolve_image_size(requested_size, suite.image_size, encoder)
         self.sim = self._make_sim(quality, observation)
         self.observation_space = self.sim.observation_space
@@ -234,13 +234,15 @@ class MarvlEnv(gym.Env):
 
         self.reward_model = None
         if self.mode.uses_vlm:
-            from marvl_envs.reward.vlm import VlmReward
-
             assert encoder is not None
-            self.reward_model = VlmReward.build(
-                env=self,
-                backbone=backbone,
+            self.reward_model = build_vlm_reward(
+                task=self.task_spec,
+                camera=self.camera_spec,
+                frames=FrameSetup(self.image_size, quality, getattr(self.sim, "renderer", "tiny")),
+                options=SimOptions(quality, observation, goal_observation, pybullet_renderer),
                 encoder=encoder,
+                backbone=backbone,
+                mode=self.mode,
                 goal_mode=goal_mode or self.task_spec.goal_mode,
                 calibration=calibration,
                 overrides=reward_params,
@@ -309,10 +311,10 @@ class MarvlEnv(gym.Env):
         partial = self.step_simulation(action)
         embedding = None
         if self.reward_model is not None:
-            embedding = self.reward_model.encode([partial["frame"]])[0]
+            embedding = self.reward_model.encode([partial.rendered])[0]
         return self.finish_step(partial, embedding)
 
-    def step_simulation(self, action: Any) -> dict[str, Any]:
+    def step_simulation(self, action: Any) -> SimStep:
         """First half of a step: simulate and render (no model). Vector envs batch the encoder between halves."""
         if self._needs_reset:
             raise gym.error.ResetNeeded("call reset() before step() (and again after an episode ends)")
@@ -321,13 +323,13 @@ class MarvlEnv(gym.Env):
         self._steps += 1
         frame = self.sim.render() if self.reward_model is not None else None
         self._frame = frame
-        return {"obs": obs, "backend_info": backend_info, "frame": frame}
+        return SimStep(obs, backend_info, frame)
 
     def finish_step(
-        self, partial: dict[str, Any], embedding: np.ndarray | None
+        self, partial: SimStep, embedding: np.ndarray | None
     ) -> tuple[Any, float, bool, bool, dict[str, Any]]:
         """Second half of a step: reward from the frame's embedding, termination, info."""
-        backend_info = partial["backend_info"]
+        backend_info = partial.backend_info
         success = self.sim.is_success(backend_info)
         r_task = 1.0 if success else 0.0
         info: dict[str, Any] = {
@@ -348,7 +350,7 @@ class MarvlEnv(gym.Env):
         terminated = self.terminate_on_success and success
         truncated = self._steps >= self.max_episode_steps and not terminated
         self._needs_reset = terminated or truncated
-        return partial["obs"], float(reward), terminated, truncated, info
+        return partial.obs, float(reward), terminated, truncated, info
 
     def _check_action(self, action: Any) -> np.ndarray:
         try:
@@ -430,4 +432,4 @@ _MAKE_OPTIONS = (
 )
 
 
-__all__ = ["MarvlEnv", "make_adapter"]
+__all__ = ["MarvlEnv", "SimStep", "make_adapter"]

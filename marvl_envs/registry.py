@@ -40,7 +40,6 @@ CAMERA_KINDS = ("named", "pose", "orbit")
 GOAL_MODES = ("fixed", "episode")
 RENDER_QUALITIES = ("full", "no-msaa", "fast")
 GOAL_OBSERVATIONS = ("hidden", "visible")  # Meta-World: is obs[-3:] (the goal position) shown
-BACKEND_CAMERA_KINDS = {name: b.camera_kinds for name, b in BACKEND_TABLE.items()}
 # reward parameters a registry (and make()) may set; value = expected type
 REWARD_PARAMS: dict[str, type | tuple[type, ...]] = {
     "mode": str,
@@ -182,19 +181,19 @@ class Registry:
                     )
             _check_task_signals(task, self.suites[task.suite].backend)
             steps = task.max_episode_steps or self.suites[task.suite].max_episode_steps
-            backend = BACKEND_TABLE[self.suites[task.suite].backend]
-            if steps is not None and backend.max_episode_steps is not None and steps > backend.max_episode_steps:
+            entry = BACKEND_TABLE[self.suites[task.suite].backend]
+            if steps is not None and entry.max_episode_steps is not None and steps > entry.max_episode_steps:
                 raise RegistryError(
                     f"{task.source}: tasks.{task.name}.max_episode_steps: {steps} is more than the backend "
-                    f"allows ({backend.max_episode_steps}: {backend.label} refuses to step past it)"
+                    f"allows ({entry.max_episode_steps}: {entry.label} refuses to step past it)"
                 )
         for suite_name, cams in self.cameras.items():
-            backend = self.suites[suite_name].backend
+            kinds = BACKEND_TABLE[self.suites[suite_name].backend].camera_kinds
             for cam in cams.values():
-                if cam.kind not in BACKEND_CAMERA_KINDS[backend]:
+                if cam.kind not in kinds:
                     raise RegistryError(
                         f"{cam.source}: cameras.{suite_name}.{cam.name}.kind: {cam.kind!r} cameras do not exist "
-                        f"for {backend}; expected one of {list(BACKEND_CAMERA_KINDS[backend])}"
+                        f"for {self.suites[suite_name].backend}; expected one of {list(kinds)}"
                     )
 
     def reward_layers(self, task: str, backbone: str) -> list[Mapping[str, Any]]:

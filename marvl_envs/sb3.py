@@ -23,7 +23,7 @@ import numpy as np
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecMonitor
 
 from marvl_envs import catalog
-from marvl_envs.env import MarvlEnv
+from marvl_envs.env import MarvlEnv, SimStep
 from marvl_envs.vector import share_calibrator
 
 
@@ -39,13 +39,13 @@ class MarvlBatchedVecEnv(DummyVecEnv):
     def _env_makers(self, n_envs: int, env_kwargs: dict[str, Any]) -> list[Callable[[], Any]]:
         return [lambda: MarvlEnv(**env_kwargs) for _ in range(n_envs)]
 
-    def _step_simulations(self) -> list[dict[str, Any]]:
+    def _step_simulations(self) -> list[SimStep]:
         return [env.step_simulation(action) for env, action in zip(self.envs, self.actions, strict=True)]
 
     def step_wait(self) -> Any:
         partials = self._step_simulations()
         model = self.envs[0].reward_model
-        embeddings = model.encode([p["frame"] for p in partials]) if model is not None else [None] * self.num_envs
+        embeddings = model.encode([p.rendered for p in partials]) if model is not None else [None] * self.num_envs
         for i, (env, partial) in enumerate(zip(self.envs, partials, strict=True)):
             obs, self.buf_rews[i], terminated, truncated, self.buf_infos[i] = env.finish_step(partial, embeddings[i])
             self.buf_dones[i] = terminated or truncated
@@ -77,7 +77,7 @@ class MarvlWorkerVecEnv(MarvlBatchedVecEnv):
 
         return [partial(WorkerSubEnv, self.pool, slot, **env_kwargs) for slot in range(n_envs)]
 
-    def _step_simulations(self) -> list[dict[str, Any]]:
+    def _step_simulations(self) -> list[SimStep]:
         from marvl_envs.vector_workers import step_simulations
 
         partials = step_simulations(self.envs, self.pool, dict(enumerate(self.actions)))  # type: ignore[arg-type]

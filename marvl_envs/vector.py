@@ -26,7 +26,7 @@ from gymnasium.envs.registration import EnvSpec
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space, concatenate, create_empty_array
 
-from marvl_envs.env import MarvlEnv
+from marvl_envs.env import MarvlEnv, SimStep
 
 
 def share_calibrator(envs: list[MarvlEnv]) -> None:
@@ -36,7 +36,7 @@ def share_calibrator(envs: list[MarvlEnv]) -> None:
         return
     for env in envs[1:]:
         assert env.reward_model is not None
-        env.reward_model.pipeline.calibrator = first.calibrator
+        env.reward_model.share_calibrator(first)
 
 
 class MarvlVectorEnv(VectorEnv):
@@ -76,7 +76,7 @@ class MarvlVectorEnv(VectorEnv):
     def _make_envs(self, num_envs: int, env_kwargs: dict[str, Any]) -> list[MarvlEnv]:
         return [MarvlEnv(**env_kwargs) for _ in range(num_envs)]
 
-    def _step_simulations(self, actions: dict[int, Any]) -> dict[int, dict[str, Any]]:
+    def _step_simulations(self, actions: dict[int, Any]) -> dict[int, SimStep]:
         """``step_simulation`` of the given sub-envs (index -> action); the workers' env does it in parallel."""
         start = time.perf_counter()
         partials = {i: self.envs[i].step_simulation(action) for i, action in actions.items()}
@@ -146,7 +146,7 @@ class MarvlVectorEnv(VectorEnv):
         self._add_seconds("reset", time.perf_counter() - start)
         partials = self._step_simulations({i: a for i, a in enumerate(actions) if not self._autoreset[i]})
         start = time.perf_counter()
-        embeddings = self._encode([p["frame"] for p in partials.values()]) if self.encoder is not None else None
+        embeddings = self._encode([p.rendered for p in partials.values()]) if self.encoder is not None else None
         encoded = time.perf_counter()
         self._add_seconds("encode", encoded - start)
         for j, (i, partial) in enumerate(partials.items()):
@@ -247,7 +247,7 @@ class MarvlWorkerVectorEnv(MarvlVectorEnv):
 
         return list(make_worker_envs(self.pool, env_kwargs))
 
-    def _step_simulations(self, actions: dict[int, Any]) -> dict[int, dict[str, Any]]:
+    def _step_simulations(self, actions: dict[int, Any]) -> dict[int, SimStep]:
         from marvl_envs.vector_workers import step_simulations
 
         return step_simulations(self.envs, self.pool, actions)  # type: ignore[arg-type]

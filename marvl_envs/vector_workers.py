@@ -34,7 +34,7 @@ from typing import Any, NoReturn
 
 import numpy as np
 
-from marvl_envs.env import MarvlEnv
+from marvl_envs.env import MarvlEnv, SimStep
 from marvl_envs.errors import MarvlError
 from marvl_envs.registry import CameraSpec
 from marvl_envs.sim.base import SimAdapter
@@ -513,7 +513,7 @@ def make_worker_envs(pool: WorkerPool, env_kwargs: dict[str, Any]) -> list[Worke
     return [WorkerSubEnv(pool, slot, **env_kwargs) for slot in range(pool.num_envs)]
 
 
-def step_simulations(envs: Sequence[WorkerSubEnv], pool: WorkerPool, actions: dict[int, Any]) -> dict[int, Any]:
+def step_simulations(envs: Sequence[WorkerSubEnv], pool: WorkerPool, actions: dict[int, Any]) -> dict[int, SimStep]:
     """``step_simulation`` of the given sub-envs, their simulators stepped in parallel by the workers.
 
     Returns sub-env index -> the partial step :meth:`MarvlEnv.finish_step` takes, as in-process.

@@ -234,7 +234,7 @@ def test_user_goal_images_are_used(tmp_path):
         assert info["goal_source"] == "fixed" and info["episode_goals_reached"] == 2
         images = np.stack([np.asarray(Image.open(folder / f"stage-{i}.png").convert("RGB")) for i in range(2)])
         assert np.allclose(model.pipeline.emb.goals, model.encoder.encode_images(images), atol=1e-6)
-        assert model.fixed_goals.steps == (-1, -1)
+        assert model.goals.frames.steps == (-1, -1)
     finally:
         env.close()
 

@@ -14,10 +14,13 @@ Example:
 
 from __future__ import annotations
 
+import glob
 import hashlib
 import json
 import math
 import os
+import re
+import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from datetime import datetime, timezone
@@ -28,6 +31,7 @@ import numpy as np
 
 from marvl_envs.errors import MarvlError
 from marvl_envs.fileio import atomic_write
+from marvl_envs.paths import cache_dir
 
 FORMAT, VERSION = "marvl-calibration", 1
 ParamValue = bool | int | float | str
@@ -195,3 +199,41 @@ def load_calibration(
     if n_stages is not None and theta.shape != (n_stages,):
         raise CalibrationCorrupt(f"calibration file {path} has {theta.size} thresholds, expected {n_stages}; {fix}")
     return theta
+
+
+def default_calibration_path(key: CalibrationKey) -> Path:
+    """Where ``marvl calibrate`` writes and ``calibration="auto"`` looks (``$MARVL_CACHE/calibration``):
+    ``<task>--<camera>--<backbone>--<mode>--<12 hex digits of the key's digest>.json``."""
+    safe = re.sub(r"[^A-Za-z0-9_.+-]+", "_", f"{key.task}--{key.camera}--{key.backbone}--{key.mode}")
+    return cache_dir() / "calibration" / f"{safe}--{key.digest()[:12]}.json"
+
+
+def find_calibration(key: CalibrationKey) -> Path | None:
+    """The file ``calibration="auto"`` uses: :func:`default_calibration_path` of ``key`` if it exists (or a file
+    under the name used before the digest was part of it, if made for ``key``). When there is none but files
+    for other setups of the same task, camera, backbone and mode exist, warn what differs: the env then
+    calibrates online, and the user may have meant to calibrate this setup."""
+    path = default_calibration_path(key)
+    if path.exists():
+        return path
+    prefix = path.name.rsplit("--", 1)[0]
+    legacy = path.with_name(f"{prefix}.json")
+    others = [legacy] if legacy.exists() else []
+    others += sorted(path.parent.glob(f"{glob.escape(prefix)}--*.json"))
+    differences = []
+    for other in others:
+        try:
+            made_for = read_calibration(other)["key"]
+        except CalibrationError:
+            continue
+        if made_for.digest() == key.digest():
+            return other
+        differences.append(f"{other.name}: {'; '.join(made_for.diff(key))}")
+    if differences:
+        warnings.warn(
+            f'calibration="auto": no calibration file for this setup in {path.parent} (files for other setups: '
+            f"{' | '.join(differences[:3])}); calibrating online. Run `marvl calibrate` with this env's options "
+            "(--option KEY=VALUE) to make one",
+            stacklevel=4,
+        )
+    return None

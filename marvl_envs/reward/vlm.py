@@ -1,29 +1,40 @@
-"""Glue between an env, its encoder, its goal images and the numeric reward pipeline.
+"""The VLM part of one env's reward: an encoder, stage texts, a goal source and the numeric pipeline.
 
-Builds the stage embeddings once (texts are cached by the encoder; goal images are encoded once,
-or once per episode for ``goal_mode="episode"``), owns the calibrator (which survives resets), and
-keys calibration files by everything theta depends on.
+Built by the composition root (``marvl_envs.compose``) from explicit parts; it holds no reference to
+an env. It builds the stage embeddings once (texts are cached by the encoder; goal images are encoded
+once, or once per episode for ``goal_mode="episode"``), owns the calibrator (which survives resets),
+and keys calibration files by everything theta depends on.
 """
 
 from __future__ import annotations
 
 import hashlib
 import os
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from marvl_envs import catalog
-from marvl_envs.goals import GoalError, GoalFrames, image_sha256, load_fixed_goals, oracle_goal_frames
-from marvl_envs.reward.calibration import CalibrationKey, load_calibration
+from marvl_envs.goals import GoalFrames, image_sha256
+from marvl_envs.reward.calibration import CalibrationKey, find_calibration, load_calibration
 from marvl_envs.reward.gating import OnlineCalibrator
-from marvl_envs.reward.modes import RewardMode, RewardParams, resolve_params
+from marvl_envs.reward.modes import RewardMode, RewardParams
 from marvl_envs.reward.pipeline import RewardPipeline, StageEmbeddings
 
 if TYPE_CHECKING:
     from marvl_envs.encoders import Encoder
-    from marvl_envs.env import MarvlEnv
+    from marvl_envs.episode_goals import GoalSource
+    from marvl_envs.registry import CameraSpec, TaskSpec
+
+
+@dataclass(frozen=True)
+class FrameSetup:
+    """What the frames the reward sees depend on (besides task and camera): part of the calibration key."""
+
+    image_size: tuple[int, int]
+    render_quality: str
+    pybullet_renderer: str = "tiny"  # PyBullet's renderer: EGL is another picture
 
 
 class VlmReward:
@@ -31,62 +42,40 @@ class VlmReward:
 
     def __init__(
         self,
-        env: MarvlEnv,
+        *,
+        task: TaskSpec,
+        camera: CameraSpec,
+        frames: FrameSetup,
         encoder: Encoder,
         backbone: str,
         mode: RewardMode,
         params: RewardParams,
-        goal_mode: str,
-        goals: GoalFrames | None,
+        goals: GoalSource,
         calibration: str | os.PathLike[str] | None,
     ) -> None:
-        self.env, self.encoder, self.backbone, self.mode, self.params = env, encoder, backbone, mode, params
-        # what the calibration key reads of the env, kept here so the key still works after close()
-        self._keyed = (
-            env.task_spec, env.camera_spec, tuple(env.image_size), env.sim_render_quality,
-            getattr(env.sim, "renderer", "tiny"),  # PyBullet's renderer: EGL is another picture
-        )  # fmt: skip
-        self.goal_mode, self.fixed_goals = goal_mode, goals
-        task = env.task_spec
+        """``backbone``: the spec as the user named it (calibration files are keyed by it); ``calibration``:
+        a ``marvl calibrate`` file, ``"auto"`` (the file ``marvl calibrate`` wrote by default for exactly this
+        setup, if any) or None (calibrate online)."""
+        self.task, self.camera, self.frames = task, camera, frames
+        self.encoder, self.backbone, self.mode, self.params, self.goals = encoder, backbone, mode, params, goals
+        self.goal_mode = goals.mode
         self.texts = [s.text for s in task.stages] if mode.multi_stage else [task.instruction]
         self.n_stages = len(self.texts)
         embedded = encoder.encode_texts([*self.texts, task.baseline])
         self.text_emb, self.baseline_emb = embedded[:-1], embedded[-1]
-        self._scratch: Any = None
         self.episode_goals_reached = self.n_stages
-        goal_emb = self._encode_goals(goals) if goals is not None else np.zeros_like(self.text_emb)
-        if calibration == "auto":  # the file `marvl calibrate` wrote by default for exactly this setup, if any
-            from marvl_envs.calibrate import find_calibration
-
+        # fixed goals are encoded once here; episode goals at every reset (zeros until the first)
+        fixed = getattr(goals, "frames", None)
+        goal_emb = self._encode_goals(fixed) if fixed is not None else np.zeros_like(self.text_emb)
+        if calibration == "auto":
             calibration = find_calibration(self.calibration_key())
         if calibration is not None:
-            env_id = f"MARVL-{task.name}-{env.camera_spec.name}-v0"
+            env_id = f"MARVL-{task.name}-{camera.name}-v0"
             theta = load_calibration(calibration, self.calibration_key(), n_stages=self.n_stages, env_id=env_id)
             calibrator = OnlineCalibrator.from_theta(theta, n_steps=params.calibration_steps, quantile=params.quantile)
         else:
             calibrator = OnlineCalibrator(params.calibration_steps, params.quantile, self.n_stages)
         self.pipeline = RewardPipeline(mode, params, self._stage_embeddings(goal_emb), calibrator)
-
-    @classmethod
-    def build(
-        cls,
-        env: MarvlEnv,
-        backbone: str | None,
-        encoder: Encoder,
-        goal_mode: str,
-        calibration: str | os.PathLike[str] | None,
-        overrides: Mapping[str, Any],
-    ) -> VlmReward:
-        from marvl_envs.encoders import resolve_backbone
-
-        spec = resolve_backbone(backbone)  # the spec as the user named it: calibration files are keyed by it
-        reg, task = catalog.registry(), env.task_spec
-        # a derived backbone (finetuned:<dir>) takes the registry's reward settings of the backbone it came from
-        params = resolve_params(*reg.reward_layers(task.name, getattr(encoder, "reward_key", spec)), overrides)
-        if env.camera_spec.name == "inline" and goal_mode == "fixed":
-            goal_mode = "episode"  # no shipped images exist for an inline pose: render them per episode
-        goals = load_fixed_goals(task, env.camera_spec) if goal_mode == "fixed" else None
-        return cls(env, encoder, spec, env.mode, params, goal_mode, goals, calibration)
 
     # --- embeddings ------------------------------------------------------------------------------------------------
     def _encode_goals(self, goals: GoalFrames) -> np.ndarray:
@@ -99,32 +88,40 @@ class VlmReward:
     def encode(self, frames: Sequence[np.ndarray]) -> np.ndarray:
         return self.encoder.encode_images(np.stack(list(frames)))
 
+    # --- calibration -----------------------------------------------------------------------------------------------
     @property
     def calibrator(self) -> OnlineCalibrator:
         return self.pipeline.calibrator
 
+    def share_calibrator(self, other: VlmReward) -> None:
+        """Gate with ``other``'s calibrator from now on: the sub-envs of a vector env then have one threshold."""
+        self.pipeline.calibrator = other.calibrator
+
     def calibration_key(self) -> CalibrationKey:
         """Everything theta depends on; a file made under any other value is stale."""
-        task, camera, image_size, render_quality, renderer = self._keyed
+        task, camera, frames = self.task, self.camera, self.frames
         params: dict[str, Any] = {
             "alpha": self.params.alpha,
             "quantile": self.params.quantile,
             "stage_texts": _digest(self.texts + [task.baseline]),
             "camera_pose": _digest([repr(sorted(camera.pose_dict().items()))]),
-            "image_size": "x".join(map(str, image_size)),
-            "render_quality": render_quality,
+            "image_size": "x".join(map(str, frames.image_size)),
+            "render_quality": frames.render_quality,
             "goal_mode": self.goal_mode,
         }
-        if renderer != "tiny":  # keyed only when not Tiny, so files made before the choice existed stay valid
-            params["pybullet_renderer"] = renderer
-        if self.fixed_goals is not None:
-            params["goal_images"] = _digest([image_sha256(g) for g in self.fixed_goals.stages])
+        if frames.pybullet_renderer != "tiny":  # keyed only when not Tiny, so files made before the choice stay valid
+            params["pybullet_renderer"] = frames.pybullet_renderer
+        fixed = getattr(self.goals, "frames", None)
+        if fixed is not None:
+            params["goal_images"] = _digest([image_sha256(g) for g in fixed.stages])
         return CalibrationKey(task.name, camera.name, self.backbone, self.mode.name, params)
 
     # --- episode -------------------------------------------------------------------------------------------------
     def reset(self, first_frame: np.ndarray, episode_seed: int) -> dict[str, Any]:
         if self.goal_mode == "episode":
-            self._render_episode_goals(episode_seed)
+            frames, rendered = self.goals.for_episode(episode_seed)
+            self.episode_goals_reached = self.n_stages if rendered else 0
+            self.pipeline.emb = self._stage_embeddings(self._encode_goals(frames))
         self.pipeline.reset(self.encode([first_frame])[0])
         return {
             "stage": 0,
@@ -134,42 +131,15 @@ class VlmReward:
             "episode_goals_reached": self.episode_goals_reached,
         }
 
-    def _render_episode_goals(self, episode_seed: int) -> None:
-        if self._scratch is None:
-            from marvl_envs.env import make_adapter
-
-            env = self.env
-            self._scratch = make_adapter(
-                env.task_spec, env.camera_spec, env.image_size, env.sim_render_quality, env.observation_form,
-                pybullet_renderer=env.pybullet_renderer,
-            )  # fmt: skip
-        camera = self.env.camera_spec
-        try:
-            frames = oracle_goal_frames(self._scratch, self.env.task_spec, episode_seed, [camera])[camera.name]
-            self.episode_goals_reached = self.n_stages
-        except GoalError:
-            # the scripted expert fails on a few seeds of a few tasks: fall back to the shipped images
-            # and say so in info["episode_goals_reached"] rather than train on a missing goal
-            if self.fixed_goals is None:
-                self.fixed_goals = load_fixed_goals(self.env.task_spec, camera)
-            frames = self.fixed_goals
-            self.episode_goals_reached = 0
-        self.pipeline.emb = self._stage_embeddings(self._encode_goals(frames))
-
     def step(self, embedding: np.ndarray) -> tuple[float, dict[str, Any]]:
         return self.pipeline.step(embedding)
 
     def close(self) -> None:
-        if self._scratch is not None:
-            self._scratch.close()
-            self._scratch = None
-        # break the env <-> reward reference cycle: a closed env is then freed at once by reference counting,
-        # not at the next full garbage collection (bench/soak.py saw ~10 MiB per make/close cycle wait for it)
-        self.env = None  # type: ignore[assignment]
+        self.goals.close()
 
 
 def _digest(items: Sequence[str]) -> str:
     return hashlib.sha256("\x1f".join(items).encode()).hexdigest()[:16]
 
 
-__all__ = ["VlmReward"]
+__all__ = ["FrameSetup", "VlmReward"]

@@ -32,11 +32,14 @@ class SimAdapter(ABC):
         self.image_size = image_size
 
     @classmethod
-    @abstractmethod
     def build(
         cls, task: TaskSpec, suite: SuiteSpec, camera: CameraSpec, image_size: tuple[int, int], options: SimOptions
     ) -> SimAdapter:
-        """The adapter for the make options (the backend table's ``build`` has checked they apply)."""
+        """The adapter for the make options (the backend table's ``build`` has checked they apply).
+
+        Every adapter a backend-table entry names overrides this (stand-ins such as the render workers'
+        ``RemoteSim`` are built by their owners instead)."""
+        raise NotImplementedError(f"{cls.__name__} is not built from make options")
 
     @abstractmethod
     def reset(self, seed: int | None, fresh: bool = False) -> tuple[Any, dict[str, Any]]:
