@@ -16,9 +16,9 @@ import time
 import torch
 
 from marvl_envs.encoders.resize import resize_uint8
-from marvl_envs.finetune.collect import load_multiview
-from marvl_envs.finetune.losses import compute_losses, perceptual_loss
-from marvl_envs.finetune.train import FinetuneConfig, TripletSampler, build_parts, make_batch, set_trainable
+from marvl_envs.training.finetune.collect import load_multiview
+from marvl_envs.training.finetune.losses import compute_losses, perceptual_loss
+from marvl_envs.training.finetune.train import FinetuneConfig, TripletSampler, build_parts, make_batch, set_trainable
 
 
 def main() -> None:

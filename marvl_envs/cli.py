@@ -138,8 +138,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 def cmd_eval_reward(args: argparse.Namespace) -> int:
-    from marvl_envs.evaluation import PAPER_TASKS, evaluate_reward
-    from marvl_envs.evaluation.report import summary_table
+    from marvl_envs.training.evaluation import PAPER_TASKS, evaluate_reward
+    from marvl_envs.training.evaluation.report import summary_table
 
     tasks = list(PAPER_TASKS) if args.tasks == ["paper"] else args.tasks
     result = evaluate_reward(
@@ -152,7 +152,7 @@ def cmd_eval_reward(args: argparse.Namespace) -> int:
 
 
 def cmd_train_backbone(args: argparse.Namespace) -> int:
-    from marvl_envs.mini.train import train_backbone
+    from marvl_envs.training.mini.train import train_backbone
 
     path = train_backbone(args.out, quick=args.quick, seed=args.seed, seconds_budget=args.seconds)
     print(f"wrote {path}")
@@ -160,8 +160,8 @@ def cmd_train_backbone(args: argparse.Namespace) -> int:
 
 
 def cmd_collect(args: argparse.Namespace) -> int:
-    from marvl_envs.evaluation import PAPER_TASKS
-    from marvl_envs.finetune.collect import CollectConfig, collect_multiview
+    from marvl_envs.training.evaluation import PAPER_TASKS
+    from marvl_envs.training.finetune.collect import CollectConfig, collect_multiview
 
     if args.tasks == ["paper"]:
         tasks = list(PAPER_TASKS)
@@ -184,8 +184,8 @@ def cmd_collect(args: argparse.Namespace) -> int:
 def cmd_finetune(args: argparse.Namespace) -> int:
     import logging
 
-    from marvl_envs.finetune.collect import CollectConfig, collect_multiview
-    from marvl_envs.finetune.train import FinetuneConfig, finetune
+    from marvl_envs.training.finetune.collect import CollectConfig, collect_multiview
+    from marvl_envs.training.finetune.train import FinetuneConfig, finetune
 
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     out = Path(args.out)
@@ -217,8 +217,8 @@ def cmd_finetune(args: argparse.Namespace) -> int:
     else:
         print(f"wrote {out / 'model.safetensors'} and {out / 'config.json'}: use backbone='finetuned:{out}'")
     if args.report:
-        from marvl_envs.finetune.report import format_report
-        from marvl_envs.finetune.run_report import write_finetune_report
+        from marvl_envs.training.finetune.report import format_report
+        from marvl_envs.training.finetune.run_report import write_finetune_report
 
         report = write_finetune_report(out, args.report_data, device=args.device or "cpu")
         print(format_report(report))

@@ -14,9 +14,9 @@ import pytest
 pytest.importorskip("metaworld")
 
 from marvl_envs.cli import main
-from marvl_envs.finetune import collect as C
-from marvl_envs.finetune.collect import CollectConfig, DatasetError, collect_multiview, load_multiview
-from marvl_envs.mini.data import HELD_OUT_FORWARD
+from marvl_envs.sim.camera_poses import HELD_OUT_FORWARD
+from marvl_envs.training.finetune import collect as C
+from marvl_envs.training.finetune.collect import CollectConfig, DatasetError, collect_multiview, load_multiview
 
 SMALL = CollectConfig(tasks=("reach", "drawer-open"), images=12, views=3, image_size=64)
 

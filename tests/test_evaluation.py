@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 
 from marvl_envs.errors import MarvlError
-from marvl_envs.evaluation import evaluate_reward, summary_table
-from marvl_envs.evaluation import metrics as M
+from marvl_envs.training.evaluation import evaluate_reward, summary_table
+from marvl_envs.training.evaluation import metrics as M
 
 
 # --- metrics -----------------------------------------------------------------------------------------------------
@@ -83,8 +83,8 @@ def test_replayed_pipeline_matches_the_env_reward(mode: str) -> None:
 
     from marvl_envs import catalog
     from marvl_envs.encoders import get_encoder
-    from marvl_envs.evaluation.rollouts import CameraReward, run_episode
     from marvl_envs.reward.gating import OnlineCalibrator
+    from marvl_envs.training.evaluation.rollouts import CameraReward, run_episode
 
     env: Any = gym.make("MARVL-reach-v0", reward=mode, backbone="tiny-random", calibration_steps=8)
     base = env.unwrapped

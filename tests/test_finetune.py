@@ -16,10 +16,10 @@ torch = pytest.importorskip("torch")
 
 from marvl_envs.encoders import BackboneError, BackboneUnavailable, clear_encoder_cache, get_encoder  # noqa: E402
 from marvl_envs.encoders.image_towers import image_tower  # noqa: E402
-from marvl_envs.finetune import losses, train  # noqa: E402
-from marvl_envs.finetune.collect import CollectConfig, collect_multiview, load_multiview  # noqa: E402
-from marvl_envs.finetune.model import CBAM, Decoder, DecoderConfig, count_parameters  # noqa: E402
-from marvl_envs.finetune.train import FinetuneConfig, FinetuneError, TripletSampler, finetune  # noqa: E402
+from marvl_envs.training.finetune import losses, train  # noqa: E402
+from marvl_envs.training.finetune.collect import CollectConfig, collect_multiview, load_multiview  # noqa: E402
+from marvl_envs.training.finetune.model import CBAM, Decoder, DecoderConfig, count_parameters  # noqa: E402
+from marvl_envs.training.finetune.train import FinetuneConfig, FinetuneError, TripletSampler, finetune  # noqa: E402
 
 SMOKE_DATA = CollectConfig(tasks=("drawer-open", "reach"), images=12, views=3, image_size=64)
 

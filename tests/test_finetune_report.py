@@ -1,4 +1,4 @@
-"""marvl_envs.finetune.report on synthetic embeddings: metrics, similarity matrix, files written by write_report."""
+"""marvl_envs.training.finetune.report on synthetic embeddings: metrics, similarity matrix, write_report's files."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from marvl_envs.finetune import report as rep
+from marvl_envs.training.finetune import report as rep
 
 N_TASKS, N_VIEWS, PER_CELL, DIM = 4, 3, 5, 32  # 60 points
 

@@ -26,7 +26,7 @@ REGISTRY = REPO_ROOT / "registry" / "metaworld_tasks.toml"
 TASK_KEYS = {"suite", "backend_task", "instruction", "baseline", "stages"}
 STAGE_KEYS = {"text", "until"}
 FINAL_UNTIL = "success > 0.5"
-from marvl_envs.evaluation import PAPER_TASKS  # noqa: E402 - the eight tasks of the MARVL paper
+from marvl_envs.training.evaluation import PAPER_TASKS  # noqa: E402 - the eight tasks of the MARVL paper
 
 
 def _load() -> dict[str, dict[str, Any]]:

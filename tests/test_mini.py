@@ -42,7 +42,10 @@ def mini():
 
 # -- loading ------------------------------------------------------------------------------------------------------
 def test_import_is_torch_free():
-    code = "import marvl_envs.encoders.mini, marvl_envs.mini, sys; assert 'torch' not in sys.modules, 'torch imported'"
+    code = (
+        "import marvl_envs.encoders.mini, marvl_envs.training.mini, sys; "
+        "assert 'torch' not in sys.modules, 'torch imported'"
+    )
     subprocess.run([sys.executable, "-c", code], check=True, env=offline_env())
 
 
@@ -138,7 +141,7 @@ def test_missing_text_package_says_how_to_install(monkeypatch):
 
 # -- labels -------------------------------------------------------------------------------------------------------
 def test_stage_progress_labels():
-    from marvl_envs.mini.data import stage_progress
+    from marvl_envs.training.mini.data import stage_progress
 
     ends = [10, 30]
     assert stage_progress(0, ends, 2) == (0, 0.0)
@@ -150,7 +153,7 @@ def test_stage_progress_labels():
 
 
 def test_progress_targets_interpolate_between_stage_texts():
-    from marvl_envs.mini.train import progress_targets
+    from marvl_envs.training.mini.train import progress_targets
 
     e = np.eye(4, dtype=np.float32)  # baseline, l0, l1 as orthogonal texts
     path = np.array([[0, 1, 2]])
@@ -200,7 +203,7 @@ def test_shipped_weights_track_drawer_open_progress(mini):
 @pytest.mark.expensive
 def test_quick_training_end_to_end(tmp_path):
     pytest.importorskip("metaworld")
-    from marvl_envs.mini.train import TrainConfig, train_backbone
+    from marvl_envs.training.mini.train import TrainConfig, train_backbone
 
     # the smallest run that still goes through every part: one task's rollouts collected in a spawned worker,
     # 100 optimiser steps, weights + config written and loaded back as a backbone (~80 s on a busy 2-core CPU)

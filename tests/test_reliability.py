@@ -273,7 +273,7 @@ def test_auto_calibration_still_finds_a_file_under_the_old_name(
 def test_dead_collect_partials_are_removed_by_the_next_collect(tmp_path: Path) -> None:
     import fcntl
 
-    from marvl_envs.finetune.collect import CollectConfig, collect_multiview
+    from marvl_envs.training.finetune.collect import CollectConfig, collect_multiview
 
     out = tmp_path / "data"
     killed = tmp_path / "data.partial-killed"  # what a SIGKILLed collect leaves: its lock file, unlocked

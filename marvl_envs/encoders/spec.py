@@ -67,7 +67,7 @@ class _Kind:
 
 
 _KINDS: dict[str, _Kind] = {}
-_OWN_MODULES = {"base", "spec", "openclip", "tiny"}  # never import these while hunting for a plugin
+_OWN_MODULES = {"base", "spec", "openclip", "tiny", "torch_base", "mini_tower", "image_towers", "resize"}  # not plugins
 
 
 def register_backbone_kind(
@@ -117,14 +117,15 @@ register_backbone_kind(
 )
 
 
-# Kinds whose plugin lives outside this subpackage; importing the module registers the kind.
-_PLUGIN_MODULES = {"mini": "marvl_envs.mini"}
+# Plugin kinds listed in a bad spec's error even before their module is imported, and where that module is
+# (importing it registers the kind); other kinds ``foo`` are found in ``marvl_envs.encoders.foo``.
+_PLUGIN_MODULES = {"mini": f"{__package__}.mini"}
 
 
 def _import_plugin(kind: str, strict: bool) -> None:
     mod = kind.replace("-", "_")
     names = [_PLUGIN_MODULES[kind]] if kind in _PLUGIN_MODULES else []
-    if mod.isidentifier() and mod not in _OWN_MODULES:
+    if mod.isidentifier() and mod not in _OWN_MODULES and f"{__package__}.{mod}" not in names:
         names.append(f"{__package__}.{mod}")
     for name in names:
         try:

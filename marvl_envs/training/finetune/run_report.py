@@ -1,5 +1,5 @@
 """``marvl finetune --report``: embeds a multi-view data set with the base backbone and with the fine-tuned
-scene encoder, and writes the evidence (:mod:`marvl_envs.finetune.report`): t-SNE before/after, the
+scene encoder, and writes the evidence (:mod:`marvl_envs.training.finetune.report`): t-SNE before/after, the
 text-image similarity matrices, silhouettes by task vs by view, and decoder reconstructions.
 
 Use a data set collected with another ``--seed`` than the training one (``--data``) to measure on scenes

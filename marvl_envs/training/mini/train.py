@@ -36,7 +36,7 @@ import torch.nn.functional as F
 from marvl_envs import catalog
 from marvl_envs.encoders.mini_tower import DEFAULT_ARCH, MiniImageTower
 from marvl_envs.fileio import atomic_write
-from marvl_envs.mini import data as data_mod
+from marvl_envs.training.mini import data as data_mod
 
 QUICK_TASKS = ("drawer-open", "button-press-topdown", "reach")
 EVAL_SEEDS = (100, 101, 102, 103, 104)  # held out: never collected for training; tools/mini_eval.py uses them
@@ -397,7 +397,7 @@ def train_backbone(
 
 
 def main(argv: list[str] | None = None) -> None:
-    """``python -m marvl_envs.mini.train OUT_DIR [--quick] [--seed N] [--seconds S]``."""
+    """``python -m marvl_envs.training.mini.train OUT_DIR [--quick] [--seed N] [--seconds S]``."""
     import argparse
 
     p = argparse.ArgumentParser(description="train the mini backbone's image tower")

@@ -7,7 +7,7 @@ pipeline per mode (the env's own ``RewardPipeline`` and stage embeddings):
    (ungated modes get a threshold too, used only by the false-positive metric);
 2. **oracle**: the scripted expert on each held-out seed, until first success + 10 steps (or the episode
    limit): Spearman of r_vlm with time progress and with the dense reward, and the drop fraction
-   (definitions in :mod:`marvl_envs.evaluation.metrics`); ``dense`` is scored as a reference mode;
+   (definitions in :mod:`marvl_envs.training.evaluation.metrics`); ``dense`` is scored as a reference mode;
 3. **random policy** on the same seeds (``random_steps`` steps): false-positive rate of gated r_stage
    (ungated: r_vlm scaled to its oracle range) above 0.5 on steps without task progress;
 4. **camera switch** along the same oracle rollouts: the camera cycles through the task's cameras every
@@ -31,7 +31,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from marvl_envs.evaluation.report import summary_table
+from marvl_envs.training.evaluation.report import summary_table
 
 DEFAULT_MODES = ("clip", "vlmrm", "tdp", "tdp+cts", "marvl")
 PAPER_TASKS = (
@@ -108,9 +108,9 @@ def evaluate_reward(
     from marvl_envs import catalog
     from marvl_envs.encoders import get_encoder, resolve_backbone
     from marvl_envs.errors import MarvlError, unknown_choice
-    from marvl_envs.evaluation.harness import evaluate_task, separability
-    from marvl_envs.evaluation.report import summarise, versions, write_json
     from marvl_envs.reward.modes import MODES, resolve_params
+    from marvl_envs.training.evaluation.harness import evaluate_task, separability
+    from marvl_envs.training.evaluation.report import summarise, versions, write_json
 
     t0 = time.perf_counter()
     reg = catalog.registry()
@@ -188,7 +188,7 @@ def evaluate_reward(
 
 
 def _figures(result: dict[str, Any], out_dir: Path) -> list[str]:
-    from marvl_envs.evaluation import figures as F
+    from marvl_envs.training.evaluation import figures as F
 
     written = []
     for task, res in result["per_task"].items():

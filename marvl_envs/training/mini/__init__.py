@@ -26,9 +26,9 @@ def train_backbone(
 
     Writes ``model.safetensors`` + ``config.json`` into ``out_dir`` (atomically) and returns it;
     load it with ``backbone="mini:<out_dir>"``. ``quick=True``: 3 tasks, a minute or so (tests).
-    See :func:`marvl_envs.mini.train.train_backbone`.
+    See :func:`marvl_envs.training.mini.train.train_backbone`.
     """
-    from marvl_envs.mini.train import train_backbone as _train
+    from marvl_envs.training.mini.train import train_backbone as _train
 
     return _train(
         out_dir, seconds_budget=seconds_budget, quick=quick, seed=seed, tasks=tasks, cache_dir=cache_dir,

@@ -8,15 +8,14 @@ seeded per task (from the task's name, not its position), so it is reproducible 
 runs in parallel worker processes.
 
 Views: the suite's named cameras except the held-out ones, plus a fresh random free-camera pose
-around the workspace for part of the frames; poses whose viewing direction lies within
-``exclude_deg`` of a held-out camera's are rejected, so held-out views stay unseen.
+around the workspace for part of the frames (:mod:`marvl_envs.sim.camera_poses`); poses whose viewing
+direction lies within ``exclude_deg`` of a held-out camera's are rejected, so held-out views stay unseen.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
-import math
 import multiprocessing as mp
 import os
 import tempfile
@@ -32,14 +31,11 @@ import numpy as np
 
 from marvl_envs import catalog
 from marvl_envs.registry import CameraSpec, TaskSpec
+from marvl_envs.sim.camera_poses import random_mujoco_pose, random_orbit_pose
 
 DATA_VERSION = 1
 SOURCE_ORACLE, SOURCE_NOISY, SOURCE_RANDOM = 0, 1, 2
 RANDOM_POSE = -1  # camera index of a random free-camera pose
-
-# Held-out camera view directions (unit forward vectors), measured from Meta-World's model after mj_forward;
-# used only to keep random poses away from them. corner3: position (0.9, 0, 1.5), fovy 45.
-HELD_OUT_FORWARD = {"metaworld": {"corner3": (-0.427, 0.317, -0.847)}}
 
 
 @dataclass(frozen=True)
@@ -99,41 +95,6 @@ def training_tasks(include_panda: bool = True) -> list[str]:
 
 
 # --- cameras ---------------------------------------------------------------------------------------------------
-def _angle_deg(a: np.ndarray, b: np.ndarray) -> float:
-    c = float(np.dot(a, b) / (np.linalg.norm(a) * np.linalg.norm(b)))
-    return math.degrees(math.acos(max(-1.0, min(1.0, c))))
-
-
-def random_mujoco_pose(rng: np.random.Generator, suite: str, held_out: Sequence[str], exclude_deg: float) -> CameraSpec:
-    """A free camera around Meta-World's table, away from the held-out views."""
-    banned = [np.asarray(HELD_OUT_FORWARD.get(suite, {})[c]) for c in held_out if c in HELD_OUT_FORWARD.get(suite, {})]
-    while True:
-        # azimuth of the viewing direction: everything but a 60-degree cone looking back at the robot's base
-        az = math.radians(rng.uniform(-60.0, 240.0))
-        el = math.radians(rng.uniform(-80.0, -10.0))
-        forward = np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])
-        if all(_angle_deg(forward, b) > exclude_deg for b in banned):
-            break
-    lookat = np.array([rng.uniform(-0.25, 0.25), rng.uniform(0.45, 0.85), rng.uniform(0.0, 0.2)])
-    distance = rng.uniform(0.8, 1.8)
-    position = lookat - distance * forward
-    return CameraSpec(
-        suite=suite, name="random-pose", kind="pose",
-        position=(float(position[0]), float(position[1]), float(position[2])),
-        lookat=(float(lookat[0]), float(lookat[1]), float(lookat[2])), fovy=float(rng.uniform(40.0, 65.0)),
-    )  # fmt: skip
-
-
-def random_orbit_pose(rng: np.random.Generator, suite: str) -> CameraSpec:
-    """A PyBullet orbit camera around panda-gym's table."""
-    return CameraSpec(
-        suite=suite, name="random-pose", kind="orbit",
-        target=(float(rng.uniform(-0.15, 0.15)), float(rng.uniform(-0.15, 0.15)), 0.0),
-        distance=float(rng.uniform(0.8, 1.4)), yaw=float(rng.uniform(-30.0, 210.0)),
-        pitch=float(rng.uniform(-80.0, -15.0)),
-    )  # fmt: skip
-
-
 def _pose_vector(cam: CameraSpec) -> np.ndarray:
     if cam.kind == "pose":
         return np.array([*cam.position, *cam.lookat, cam.fovy or 0.0], np.float32)  # type: ignore[misc]

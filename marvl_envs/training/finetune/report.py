@@ -17,8 +17,8 @@ from typing import Any
 
 import numpy as np
 
-from marvl_envs.evaluation.report import to_jsonable
 from marvl_envs.fileio import atomic_write
+from marvl_envs.training.evaluation.report import to_jsonable
 
 METRIC_KEYS = ("silhouette_task", "silhouette_view", "knn_task_accuracy", "knn_view_accuracy")
 _MARKERS = ("o", "s", "^", "v", "D", "P", "X", "*", "<", ">", "h", "p")

@@ -9,10 +9,10 @@ from typing import Any
 import numpy as np
 
 from marvl_envs import catalog
-from marvl_envs.evaluation import metrics as M
-from marvl_envs.evaluation.rollouts import CameraReward, Curve, Episode, run_episode, switch_camera
 from marvl_envs.registry import CameraSpec
 from marvl_envs.reward.modes import MODES, RewardParams
+from marvl_envs.training.evaluation import metrics as M
+from marvl_envs.training.evaluation.rollouts import CameraReward, Curve, Episode, run_episode, switch_camera
 
 EXTRA_AFTER_SUCCESS = 10  # oracle episodes end this many steps after the first success
 ORACLE_METRICS = ("spearman_time", "spearman_dense", "drop_fraction_time", "drop_fraction_dense")

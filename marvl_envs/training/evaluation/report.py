@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from marvl_envs.evaluation.metrics import nanmean
+from marvl_envs.training.evaluation.metrics import nanmean
 
 # (section of a camera's result, metric) pairs that the summary averages
 SUMMARY_METRICS = (

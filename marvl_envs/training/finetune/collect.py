@@ -59,9 +59,9 @@ import numpy as np
 
 from marvl_envs import catalog
 from marvl_envs.errors import MarvlError, unknown_choice
-from marvl_envs.evaluation import PAPER_TASKS
 from marvl_envs.fileio import atomic_write
 from marvl_envs.registry import RENDER_QUALITIES, CameraSpec
+from marvl_envs.training.evaluation import PAPER_TASKS
 
 FORMAT = "marvl-multiview"
 VERSION = 1
@@ -176,7 +176,7 @@ def _rng(config: CollectConfig, *key: str) -> np.random.Generator:
 
 def sample_views(config: CollectConfig) -> dict[str, list[CameraSpec]]:
     """The ``views`` camera poses of each suite that ``config.tasks`` touches (suites in order of first use)."""
-    from marvl_envs.mini.data import random_mujoco_pose, random_orbit_pose
+    from marvl_envs.sim.camera_poses import random_mujoco_pose, random_orbit_pose
 
     reg = catalog.registry()
     out: dict[str, list[CameraSpec]] = {}
