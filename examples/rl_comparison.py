@@ -24,6 +24,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import marvl_envs
 from marvl_envs.threads import THREAD_VARS
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -44,7 +45,7 @@ class Run:
 
     @property
     def env_id(self) -> str:
-        return f"MARVL-{self.task}-v0" if self.camera is None else f"MARVL-{self.task}-{self.camera}-v0"
+        return marvl_envs.env_id(self.task, self.camera)
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:

@@ -40,6 +40,9 @@ def register_file(path: str | os.PathLike[str]) -> list[str]:
     return catalog.register_file(os.fspath(path))
 
 
+env_id = catalog.env_id
+
+
 def __getattr__(name: str) -> Any:
     # ENV_IDS is computed on access so it includes ids added by register_file()
     if name == "ENV_IDS":
@@ -54,5 +57,6 @@ __all__ = [
     "UnknownChoiceError",
     "UnknownOptionError",
     "__version__",
+    "env_id",
     "register_file",
 ]

@@ -56,12 +56,18 @@ def registry() -> Registry:
         return _registry
 
 
+def env_id(task: str, camera: str | None = None) -> str:
+    """The Gymnasium id of a task seen from a camera: ``MARVL-<task>-v0`` (default camera) or
+    ``MARVL-<task>-<camera>-v0``. Every id the package registers is spelled by this function."""
+    return f"MARVL-{task}-v0" if camera is None else f"MARVL-{task}-{camera}-v0"
+
+
 def env_ids_for(reg: Registry) -> dict[str, tuple[str, str | None]]:
     ids: dict[str, tuple[str, str | None]] = {}
     for task in reg.tasks:
-        ids[f"MARVL-{task}-v0"] = (task, None)
+        ids[env_id(task)] = (task, None)
         for camera in reg.task_cameras(task):
-            ids[f"MARVL-{task}-{camera}-v0"] = (task, camera)
+            ids[env_id(task, camera)] = (task, camera)
     return ids
 
 

@@ -10,6 +10,7 @@ Example:
 
 from __future__ import annotations
 
+import inspect
 import os
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -190,7 +191,7 @@ class MarvlEnv(gym.Env):
             )
         for key in reward_params:
             if key not in REWARD_PARAMS or key == "mode":
-                valid = [*sorted(set(REWARD_PARAMS) - {"mode"}), *_MAKE_OPTIONS]
+                valid = [*sorted(set(REWARD_PARAMS) - {"mode"}), *make_options()]
                 raise unknown_option("MarvlEnv.__init__", key, valid, "these are gym.make keyword arguments")
         self._init_kwargs = dict(
             task=task,
@@ -412,24 +413,15 @@ class MarvlEnv(gym.Env):
             self.reward_model.calibrator.load_state_dict(state["calibration_state"])
 
 
-_MAKE_OPTIONS = (
-    "camera",
-    "reward",
-    "backbone",
-    "render_mode",
-    "render_quality",
-    "image_size",
-    "observation",
-    "goal_observation",
-    "pybullet_renderer",
-    "terminate_on_success",
-    "invalid_action",
-    "goal_mode",
-    "calibration",
-    "device",
-    "precision",
-    "runtime",
-)
+def make_options() -> tuple[str, ...]:
+    """The gym.make keyword options MarvlEnv takes, read off its signature (so the list cannot drift);
+    ``task`` and ``id_camera`` come from the env id, not the user."""
+    params = inspect.signature(MarvlEnv.__init__).parameters.values()
+    return tuple(
+        p.name
+        for p in params
+        if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY) and p.name not in ("self", "task", "id_camera")
+    )
 
 
 __all__ = ["MarvlEnv", "SimStep", "make_adapter"]

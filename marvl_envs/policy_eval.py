@@ -52,7 +52,7 @@ def evaluate_on_cameras(
         kwargs: dict[str, Any] = {"reward": reward}
         if reward not in ("sparse", "dense"):
             kwargs.update(backbone=backbone, calibration="auto")
-        env = gym.make(f"MARVL-{task}-{camera}-v0", **kwargs)
+        env = gym.make(catalog.env_id(task, camera), **kwargs)
         successes: list[bool] = []
         lengths: list[int] = []
         r_vlm: list[float] = []

@@ -18,7 +18,7 @@ from __future__ import annotations
 import math
 import sys
 from collections.abc import Iterable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from types import MappingProxyType
 from typing import Any
@@ -40,16 +40,11 @@ CAMERA_KINDS = ("named", "pose", "orbit")
 GOAL_MODES = ("fixed", "episode")
 RENDER_QUALITIES = ("full", "no-msaa", "fast")
 GOAL_OBSERVATIONS = ("hidden", "visible")  # Meta-World: is obs[-3:] (the goal position) shown
-# reward parameters a registry (and make()) may set; value = expected type
+# reward parameters a registry (and make()) may set; value = expected type. Derived from RewardParams so a new
+# parameter is declared once; ``mode`` is the registry's name for the default reward mode.
 REWARD_PARAMS: dict[str, type | tuple[type, ...]] = {
     "mode": str,
-    "rho": float,
-    "alpha": float,
-    "quantile": float,
-    "kappa": float,
-    "stage_threshold": float,
-    "patience": int,
-    "calibration_steps": int,
+    **{f.name: (int if f.type in (int, "int") else float) for f in fields(RewardParams)},
 }
 
 
@@ -119,6 +114,7 @@ class TaskSpec:
     reward_by_backbone: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
     max_episode_steps: int | None = None  # overrides the suite's
     source: str = ""
+    tags: tuple[str, ...] = ()  # e.g. "paper": the MARVL paper's Meta-World tasks
 
 
 @dataclass(frozen=True)
@@ -206,6 +202,10 @@ class Registry:
             spec.reward,
             spec.reward_by_backbone.get(backbone, {}),
         ]
+
+    def tagged(self, tag: str) -> tuple[str, ...]:
+        """Names of the tasks carrying ``tag`` (registry ``tags = [...]``), in registry order."""
+        return tuple(name for name, task in self.tasks.items() if tag in task.tags)
 
     def task_cameras(self, task: str) -> tuple[str, ...]:
         spec = self.tasks[task]
@@ -470,8 +470,12 @@ def _parse_task(name: str, entry: Mapping[str, Any], path: Path) -> TaskSpec:
         "goal_mode": str,
         "reward": dict,
         "max_episode_steps": int,
+        "tags": list,
     }
     _check_keys(entry, allowed, where, entry_name, required=("suite", "backend_task", "instruction", "stages"))
+    tags = entry.get("tags", [])
+    if not all(isinstance(t, str) and t for t in tags):
+        raise RegistryError(f"{where}: {entry_name}.tags: expected an array of non-empty strings, got {tags!r}")
     if not name or not all(c.isalnum() or c == "-" for c in name):
         raise RegistryError(f"{where}: {entry_name}: task names may use letters, digits and '-' only")
     if not entry["stages"]:
@@ -508,6 +512,7 @@ def _parse_task(name: str, entry: Mapping[str, Any], path: Path) -> TaskSpec:
         ),
         max_episode_steps=_positive_int(entry, "max_episode_steps", where, entry_name),
         source=where,
+        tags=tuple(tags),
     )
 
 

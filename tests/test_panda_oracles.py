@@ -11,9 +11,9 @@ import pytest
 
 pytest.importorskip("panda_gym")
 
+from marvl_envs import catalog
 from marvl_envs.conditions import Condition
 from marvl_envs.sim.panda_oracles import (
-    PANDA_DEFAULT_STAGES,
     PANDA_GYM_IDS,
     PANDA_SIGNALS,
     PANDA_TASKS,
@@ -22,6 +22,14 @@ from marvl_envs.sim.panda_oracles import (
     panda_signals,
 )
 
+# the built-in tasks' stages (registry/panda_tasks.toml), by Panda task name: what the oracles must pass
+_REG = catalog.registry()
+DEFAULT_STAGES = {
+    task: [(s.text, s.until.text) for s in spec.stages]
+    for task, gym_id in PANDA_GYM_IDS.items()
+    for spec in _REG.tasks.values()
+    if spec.backend_task == gym_id and catalog.is_builtin(spec.source)
+}
 SEEDS = range(5)
 # measured on seeds 0..9: 10/10 for every task but flip (3/10; 2/5 on seeds 0..4), which is only partly solved
 MIN_SUCCESS = {"reach": 0.8, "push": 0.8, "slide": 0.8, "pick-and-place": 0.8, "stack": 0.8, "flip": 0.2}
@@ -33,7 +41,7 @@ def _rollout(task: str, seed: int) -> tuple[bool, list[int]]:
     oracle = make_panda_oracle(task)
     oracle.reset()
     obs, _ = env.reset(seed=seed)
-    init, stages = obs, [Condition.parse(c) for _, c in PANDA_DEFAULT_STAGES[task]]
+    init, stages = obs, [Condition.parse(c) for _, c in DEFAULT_STAGES[task]]
     fired: list[int] = []
     success = False
     for step in range(1, env.spec.max_episode_steps + 1):
@@ -59,8 +67,8 @@ def rollouts() -> dict[str, list[tuple[bool, list[int]]]]:
 
 
 def test_tables_are_consistent() -> None:
-    assert set(PANDA_GYM_IDS) == set(PANDA_SIGNALS) == set(PANDA_DEFAULT_STAGES) == set(PANDA_TASKS)
-    for task, stages in PANDA_DEFAULT_STAGES.items():
+    assert set(PANDA_GYM_IDS) == set(PANDA_SIGNALS) == set(DEFAULT_STAGES) == set(PANDA_TASKS)
+    for task, stages in DEFAULT_STAGES.items():
         assert stages[-1][1] == "success > 0.5"
         for text, cond in stages:
             assert text
@@ -85,7 +93,7 @@ def test_flip_oracle_partial(rollouts: dict) -> None:
 
 @pytest.mark.parametrize("task", PANDA_TASKS)
 def test_stages_fire_in_order(task: str, rollouts: dict) -> None:
-    n = len(PANDA_DEFAULT_STAGES[task])
+    n = len(DEFAULT_STAGES[task])
     # stack: panda's lenient 6-d threshold (0.1 m) can call success while the first cube is placed,
     # before the later stages; such seeds are skipped, but one seed must pass every boundary
     complete = [fired for ok, fired in rollouts[task] if ok and len(fired) == n]

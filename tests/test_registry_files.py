@@ -452,15 +452,15 @@ def panda_user_tasks(tmp_path_factory):
     (fresh: marvl_envs.sim.panda_oracles.ensure_flip_texture patches panda-gym process-wide once called)."""
     if importlib.util.find_spec("panda_gym") is None:
         pytest.skip("panda-gym is not installed")
-    from marvl_envs.sim.panda_oracles import PANDA_DEFAULT_STAGES, PANDA_GYM_IDS
+    from marvl_envs.sim import PANDA_GYM_IDS
 
     prefix = unique_name("user-panda")
     lines = ["schema = 1"]
     for task in PANDA_TASKS:
         name = f"{prefix}-{task}"
         lines += [f"[tasks.{name}]", 'suite = "panda"', f'backend_task = "{PANDA_GYM_IDS[task]}"', 'instruction = "x"']
-        for text, until in PANDA_DEFAULT_STAGES[task]:
-            lines += [f"[[tasks.{name}.stages]]", f'text = "{text}"', f'until = "{until}"']
+        for stage in catalog.registry().tasks[f"panda-{task}"].stages:  # the built-in task's stages
+            lines += [f"[[tasks.{name}.stages]]", f'text = "{stage.text}"', f'until = "{stage.until.text}"']
     path = tmp_path_factory.mktemp("panda") / "panda.toml"
     path.write_text("\n".join(lines) + "\n", encoding="utf-8")
     code = f"""
@@ -490,3 +490,20 @@ print("RESULTS " + json.dumps(results))
 def test_user_panda_task_makes(panda_user_tasks, task):
     assert panda_user_tasks[task].startswith("ok "), panda_user_tasks[task]
     assert panda_user_tasks[task].endswith("(224, 224, 3) uint8")
+
+
+# --- tags ----------------------------------------------------------------------------------------------------------
+
+
+def test_paper_tag_names_the_papers_eight_meta_world_tasks():
+    paper = catalog.registry().tagged("paper")
+    assert len(paper) == 8 and {"reach", "button-press-topdown", "window-close", "drawer-open"} <= set(paper)
+    assert all(catalog.registry().tasks[t].suite == "metaworld" for t in paper)
+
+
+def test_user_tags_are_read_and_bad_tags_refused(write_registry):
+    name = unique_name()
+    marvl_envs.register_file(write_registry(task_toml(name, tags='["mine", "paper-like"]')))
+    assert name in catalog.registry().tagged("mine") and name not in catalog.registry().tagged("paper")
+    bad = unique_name()
+    assert_rejected(write_registry(task_toml(bad, tags='["ok", 3]')), f"tasks.{bad}.tags", "non-empty strings")

@@ -16,6 +16,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from marvl_envs.catalog import env_id
 from marvl_envs.goals import GoalFrames, image_sha256
 from marvl_envs.reward.calibration import CalibrationKey, find_calibration, load_calibration
 from marvl_envs.reward.gating import OnlineCalibrator
@@ -70,8 +71,9 @@ class VlmReward:
         if calibration == "auto":
             calibration = find_calibration(self.calibration_key())
         if calibration is not None:
-            env_id = f"MARVL-{task.name}-{camera.name}-v0"
-            theta = load_calibration(calibration, self.calibration_key(), n_stages=self.n_stages, env_id=env_id)
+            theta = load_calibration(
+                calibration, self.calibration_key(), n_stages=self.n_stages, env_id=env_id(task.name, camera.name)
+            )
             calibrator = OnlineCalibrator.from_theta(theta, n_steps=params.calibration_steps, quantile=params.quantile)
         else:
             calibrator = OnlineCalibrator(params.calibration_steps, params.quantile, self.n_stages)

@@ -1,5 +1,6 @@
 """Scripted oracles (phase machines, P control on the ee, privileged state from ``env.unwrapped``) and the stage
-signals ``PANDA_DEFAULT_STAGES`` conditions are written over, for Panda-Gym 3 tasks. Numpy only at import."""
+signals the stage conditions of registry/panda_tasks.toml are written over, for Panda-Gym 3 tasks. Numpy only at
+import."""
 
 from __future__ import annotations
 
@@ -12,36 +13,6 @@ from typing import Any
 import numpy as np
 
 from marvl_envs.sim import PANDA_GYM_IDS, PANDA_SIGNALS, PANDA_TASKS  # the vocabulary: the backend table
-
-PANDA_DEFAULT_STAGES: dict[str, list[tuple[str, str]]] = {
-    "reach": [("move the gripper to the target", "success > 0.5")],
-    "push": [
-        ("move the gripper behind the cube", "tcp_to_obj < 0.07 and tcp_height < 0.012"),
-        ("push the cube to the target", "success > 0.5"),
-    ],
-    "slide": [
-        ("move the gripper behind the puck", "tcp_to_obj < 0.075 and tcp_height < 0.012"),
-        ("hit the puck", "obj_moved > 0.05"),
-        ("slide the puck onto the target", "success > 0.5"),
-    ],
-    "pick-and-place": [
-        ("move the open gripper above the cube", "tcp_to_obj < 0.07 and tcp_height > 0.04 and gripper_opening > 0.06"),
-        ("grasp the cube", "tcp_to_obj < 0.015 and gripper_opening < 0.045"),
-        ("lift the cube", "obj_lift > 0.03"),
-        ("move the cube to the target", "success > 0.5"),
-    ],
-    "stack": [
-        ("pick up the blue cube", "obj_lift > 0.03"),
-        ("place the blue cube on the target", "obj1_to_target < 0.02 and gripper_opening > 0.05"),
-        ("pick up the green cube", "obj2_lift > 0.03"),
-        ("stack the green cube on the blue cube", "success > 0.5"),
-    ],
-    "flip": [
-        ("press the gripper on top of the cube", "tcp_to_obj < 0.035 and tcp_height > 0.01"),
-        ("roll the cube to the target orientation", "success > 0.5"),
-    ],
-}
-
 
 _NAMES = {"reach": (), "stack": ("object1", "object2")}  # sim body names; other tasks: ("object",)
 
