@@ -200,6 +200,20 @@ def test_tiny_deterministic_and_leaves_global_rng(tiny):
     np.testing.assert_array_equal(other.encode_texts(["a robot arm"]), tiny.encode_texts(["a robot arm"]))
 
 
+def test_tiny_arch_is_the_shipped_config(tiny):
+    """marvl-tiny is open_clip's reading of the package-data JSON (no copy of it in the code)."""
+    import json
+
+    import open_clip
+
+    from marvl_envs.encoders import openclip as oc
+    from marvl_envs.encoders.tiny import TINY_ARCH
+
+    path = oc.MODEL_CONFIGS_DIR / f"{TINY_ARCH}.json"
+    assert open_clip.get_model_config(TINY_ARCH) == json.loads(path.read_text())
+    assert tiny.embed_dim == json.loads(path.read_text())["embed_dim"] == 64
+
+
 def test_tiny_identical_across_processes(tiny):
     code = (
         "import numpy as np, sys; from marvl_envs.encoders.tiny import TinyRandomEncoder as T;"

@@ -13,11 +13,10 @@ pytest.importorskip("open_clip")
 from marvl_envs.encoders import BackboneError, BackboneUnavailable
 from marvl_envs.encoders import openclip as oc
 from marvl_envs.encoders.spec import BackboneSpec
-from marvl_envs.encoders.tiny import TINY_ARCH, TINY_SEED, ensure_tiny_arch
+from marvl_envs.encoders.tiny import TINY_ARCH, TINY_SEED
 
 
 def tiny_encoder(runtime: str = "torch", precision: str = "fp32") -> oc.OpenClipEncoder:
-    ensure_tiny_arch()
     model, preprocess, tokenizer, dim = oc.load_openclip(TINY_ARCH, "random", seed=TINY_SEED)
     return oc.OpenClipEncoder(
         model, preprocess, tokenizer, spec="tiny", embed_dim=dim, precision=precision, runtime=runtime

@@ -23,6 +23,7 @@ import urllib.error
 import urllib.request
 import warnings
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -36,6 +37,10 @@ from .torch_base import TorchEncoder
 
 PROBE_TIMEOUT_S = 3.0
 RANDOM_SEED = 0  # "@random" weights are seeded so every process builds the same model
+# Our own open_clip archs (marvl-tiny), one JSON each, named after the arch: open_clip's format, shipped as package data
+MODEL_CONFIGS_DIR = Path(__file__).resolve().parent / "model_configs"
+_CONFIGS_LOCK = threading.Lock()
+_configs_added = False
 
 _FIXES = (
     "to fix, either:\n"
@@ -176,10 +181,18 @@ def _closest(word: str, options: list[str], n: int = 8) -> str:
     return ", ".join(best) + more
 
 
-def _check_arch(arch: str) -> None:
-    from .tiny import ensure_tiny_arch  # our own small arch (marvl-tiny) is valid everywhere
+def add_model_configs() -> None:
+    """Register the archs of :data:`MODEL_CONFIGS_DIR` with open_clip, once per process (thread-safe)."""
+    global _configs_added
+    with _CONFIGS_LOCK:
+        if not _configs_added:
+            # open_clip keeps the folder and re-reads it whenever its registry is rescanned
+            open_clip.add_model_config(MODEL_CONFIGS_DIR)
+            _configs_added = True
 
-    ensure_tiny_arch()
+
+def _check_arch(arch: str) -> None:
+    add_model_configs()  # our own archs (marvl-tiny) are valid everywhere
     models = open_clip.list_models()
     if arch not in models:
         raise BackboneError(f"unknown open_clip arch {arch!r}; closest: {_closest(arch, models)}")
