@@ -52,3 +52,15 @@ def random_orbit_pose(rng: np.random.Generator, suite: str) -> CameraSpec:
         distance=float(rng.uniform(0.8, 1.4)), yaw=float(rng.uniform(-30.0, 210.0)),
         pitch=float(rng.uniform(-80.0, -15.0)),
     )  # fmt: skip
+
+
+def random_pose(
+    rng: np.random.Generator, suite: str, camera_kinds: Sequence[str], held_out: Sequence[str], exclude_deg: float
+) -> CameraSpec:
+    """A random free camera of a kind the suite's backend renders (its backend-table ``camera_kinds``):
+    a MuJoCo free camera (``pose``) away from the held-out views, or a PyBullet ``orbit`` camera."""
+    if "pose" in camera_kinds:
+        return random_mujoco_pose(rng, suite, held_out, exclude_deg)
+    if "orbit" in camera_kinds:
+        return random_orbit_pose(rng, suite)
+    raise ValueError(f"suite {suite!r}: its backend has no free camera kind to sample (kinds {list(camera_kinds)})")

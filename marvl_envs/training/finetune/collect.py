@@ -61,12 +61,12 @@ from marvl_envs import catalog
 from marvl_envs.errors import MarvlError, unknown_choice
 from marvl_envs.fileio import atomic_write
 from marvl_envs.registry import RENDER_QUALITIES, CameraSpec
+from marvl_envs.sim import BACKENDS
 from marvl_envs.training.evaluation import PAPER_TASKS
 
 FORMAT = "marvl-multiview"
 VERSION = 1
 SOURCES = ("oracle", "random")
-_SOFTWARE = {"metaworld": ("metaworld", "mujoco"), "panda": ("panda-gym", "pybullet")}
 
 
 class DatasetError(MarvlError):
@@ -176,7 +176,7 @@ def _rng(config: CollectConfig, *key: str) -> np.random.Generator:
 
 def sample_views(config: CollectConfig) -> dict[str, list[CameraSpec]]:
     """The ``views`` camera poses of each suite that ``config.tasks`` touches (suites in order of first use)."""
-    from marvl_envs.sim.camera_poses import random_mujoco_pose, random_orbit_pose
+    from marvl_envs.sim.camera_poses import random_pose
 
     reg = catalog.registry()
     out: dict[str, list[CameraSpec]] = {}
@@ -185,12 +185,9 @@ def sample_views(config: CollectConfig) -> dict[str, list[CameraSpec]]:
         if suite in out:
             continue
         rng = _rng(config, "views", suite)
-        if reg.suites[suite].backend == "metaworld":
-            cams = [
-                random_mujoco_pose(rng, suite, config.held_out_cameras, config.exclude_deg) for _ in range(config.views)
-            ]
-        else:
-            cams = [random_orbit_pose(rng, suite) for _ in range(config.views)]
+        kinds = BACKENDS[reg.suites[suite].backend].camera_kinds
+        held_out, exclude = config.held_out_cameras, config.exclude_deg
+        cams = [random_pose(rng, suite, kinds, held_out, exclude) for _ in range(config.views)]
         out[suite] = [replace(cam, name=f"view{k}") for k, cam in enumerate(cams)]
     return out
 
@@ -256,14 +253,14 @@ def _software(suites: Sequence[str]) -> dict[str, str | None]:
     reg = catalog.registry()
     names = ["marvl-envs", "numpy", "pillow"]
     for suite in suites:
-        names += [n for n in _SOFTWARE.get(reg.suites[suite].backend, ()) if n not in names]
+        names += [n for n in BACKENDS[reg.suites[suite].backend].distributions if n not in names]
     out: dict[str, str | None] = {}
     for name in names:
         try:
             out[name] = version(name)
         except PackageNotFoundError:
             out[name] = None
-    if any(reg.suites[s].backend == "metaworld" for s in suites):
+    if any("mujoco" in BACKENDS[reg.suites[s].backend].requires for s in suites):
         out["MUJOCO_GL"] = os.environ.get("MUJOCO_GL")  # the GL stack changes MuJoCo's pixels
     return out
 

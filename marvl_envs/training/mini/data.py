@@ -30,8 +30,10 @@ from typing import Any
 import numpy as np
 
 from marvl_envs import catalog
+from marvl_envs.paths import cache_dir
 from marvl_envs.registry import CameraSpec, TaskSpec
-from marvl_envs.sim.camera_poses import random_mujoco_pose, random_orbit_pose
+from marvl_envs.sim import BACKENDS
+from marvl_envs.sim.camera_poses import random_pose
 
 DATA_VERSION = 1
 SOURCE_ORACLE, SOURCE_NOISY, SOURCE_RANDOM = 0, 1, 2
@@ -81,17 +83,15 @@ def task_rng(config: CollectConfig, task: str) -> np.random.Generator:
 
 
 def default_cache_dir() -> Path:
-    root = os.environ.get("MARVL_CACHE") or os.path.join(os.environ.get("XDG_CACHE_HOME") or "~/.cache", "marvl_envs")
-    return Path(os.path.expanduser(root)) / "mini-data"
+    return cache_dir() / "mini-data"
 
 
-def training_tasks(include_panda: bool = True) -> list[str]:
-    """Every registered task of a Meta-World suite, then the Panda ones (if any are registered)."""
+def training_tasks(backends: Sequence[str] | None = None) -> list[str]:
+    """Every registered task of the given backends (default: all), grouped by backend in the table's order
+    (Meta-World, then Panda-Gym)."""
     reg = catalog.registry()
-    backends = {name: s.backend for name, s in reg.suites.items()}
-    mw = [t for t, spec in reg.tasks.items() if backends[spec.suite] == "metaworld"]
-    panda = [t for t, spec in reg.tasks.items() if backends[spec.suite] == "panda"] if include_panda else []
-    return mw + panda
+    chosen = [b for b in BACKENDS if backends is None or b in backends]
+    return [t for b in chosen for t, spec in reg.tasks.items() if reg.suites[spec.suite].backend == b]
 
 
 # --- cameras ---------------------------------------------------------------------------------------------------
@@ -125,9 +125,8 @@ def _pick_camera(
     rng: np.random.Generator, config: CollectConfig, suite: str, backend: str, named: list[CameraSpec]
 ) -> tuple[CameraSpec, int]:
     if not named or rng.random() < config.random_view_fraction:
-        if backend == "metaworld":
-            return random_mujoco_pose(rng, suite, config.held_out_cameras, config.exclude_deg), RANDOM_POSE
-        return random_orbit_pose(rng, suite), RANDOM_POSE
+        kinds = BACKENDS[backend].camera_kinds
+        return random_pose(rng, suite, kinds, config.held_out_cameras, config.exclude_deg), RANDOM_POSE
     i = int(rng.integers(len(named)))
     return named[i], i
 
@@ -161,7 +160,8 @@ def collect_task(task_name: str, config: CollectConfig) -> dict[str, Any]:
     n_stages = len(task.stages)
     out = TaskFrames()
     stats: dict[str, float] = {"episodes": 0, "failed_episodes": 0, "dropped_frames": 0}
-    is_panda = suite.backend == "panda"
+    # Panda-Gym's 50-step episodes (and its slow renders): a fixed number of frames per episode, fewer random ones
+    is_panda = adapter.max_episode_steps <= 100
     t0 = time.perf_counter()
     try:
         for si, seed in enumerate(config.seeds):
