@@ -31,19 +31,16 @@ from typing import Any
 # rendering is never used here, but metaworld/mujoco may pick a GL backend at import time
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
-if str(REPO_ROOT) not in sys.path:
-    sys.path.insert(0, str(REPO_ROOT))
-
-from marvl_envs.conditions import Condition  # noqa: E402
-from marvl_envs.sim.metaworld_signals import METAWORLD_SIGNALS, metaworld_signals  # noqa: E402
+from marvl_envs import catalog
+from marvl_envs.conditions import Condition
+from marvl_envs.sim.metaworld_signals import METAWORLD_SIGNALS, metaworld_signals
 
 if sys.version_info >= (3, 11):
     import tomllib
 else:  # pragma: no cover - exercised on 3.10 only
     import tomli as tomllib
 
-DEFAULT_REGISTRY = REPO_ROOT / "registry" / "metaworld_tasks.toml"
+DEFAULT_REGISTRY = catalog.data_dir("registry") / "metaworld_tasks.toml"
 MAX_STEPS = 500  # Meta-World v3's max_path_length; stepping past it raises
 FALLBACK_SEEDS = (0, 1, 2, 3, 4)
 FALLBACK_MIN_PASSES = 2

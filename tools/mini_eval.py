@@ -19,8 +19,8 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
+import math
 import os
-import sys
 import time
 import warnings
 from pathlib import Path
@@ -28,37 +28,22 @@ from typing import Any
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
 from marvl_envs import catalog
 from marvl_envs.goals import GoalError, oracle_goal_frames
 from marvl_envs.reward.modes import MODES, RewardParams
 from marvl_envs.reward.pipeline import RewardPipeline, StageEmbeddings
 from marvl_envs.reward.projection import cosine, tdp_score
+from marvl_envs.training.evaluation import metrics
 
-PAPER_TASKS = ("button-press-topdown", "door-open", "drawer-open", "push", "window-open", "window-close",
-               "drawer-close", "reach")  # fmt: skip
+PAPER_TASKS = catalog.registry().tagged("paper")
 THRESHOLDS = (0.8, 0.85, 0.9, 0.92, 0.94, 0.95, 0.96, 0.97, 0.98, 0.99, 0.995, 0.997)
 
 
 def spearman(x: np.ndarray, y: np.ndarray) -> float:
-    """Spearman rank correlation (average ranks for ties); 0 when either side is constant."""
-
-    def ranks(v: np.ndarray) -> np.ndarray:
-        order = np.argsort(v, kind="mergesort")
-        r = np.empty(len(v))
-        r[order] = np.arange(len(v))
-        for val in np.unique(v):  # average tied ranks
-            tie = v == val
-            if tie.sum() > 1:
-                r[tie] = r[tie].mean()
-        return r
-
-    rx, ry = ranks(np.asarray(x, float)), ranks(np.asarray(y, float))
-    sx, sy = rx.std(), ry.std()
-    if sx == 0 or sy == 0:
-        return 0.0
-    return float(((rx - rx.mean()) * (ry - ry.mean())).mean() / (sx * sy))
+    """``marvl eval-reward``'s Spearman (evaluation.metrics), with 0 where it is undefined (a constant side, or
+    fewer than 3 frames), as this table has always averaged it."""
+    value = metrics.spearman(x, y)
+    return 0.0 if math.isnan(value) else value
 
 
 def rollout(adapter: Any, task: Any, seed: int, cameras: list[Any]) -> dict[str, Any] | None:

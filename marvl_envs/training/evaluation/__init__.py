@@ -31,19 +31,11 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from marvl_envs import catalog
 from marvl_envs.training.evaluation.report import summary_table
 
 DEFAULT_MODES = ("clip", "vlmrm", "tdp", "tdp+cts", "marvl")
-PAPER_TASKS = (
-    "button-press-topdown",
-    "door-open",
-    "drawer-open",
-    "push",
-    "window-open",
-    "window-close",
-    "drawer-close",
-    "reach",
-)
+PAPER_TASKS = catalog.registry().tagged("paper")  # the registry's tags = ["paper"]: the paper's 8 Meta-World tasks
 CALIBRATION_SEED = 1_000_000  # calibration episodes use seeds from here: never one of the evaluated seeds
 
 
