@@ -48,7 +48,7 @@ def test_all_50_v3_tasks_are_declared() -> None:
 @pytest.mark.parametrize("name", sorted(TASKS))
 def test_task_schema(name: str) -> None:
     task = TASKS[name]
-    assert set(task) == TASK_KEYS, f"{name}: keys {sorted(task)}"
+    assert set(task) - {"tags"} == TASK_KEYS, f"{name}: keys {sorted(task)}"  # tags: optional
     assert task["suite"] == "metaworld"
     assert task["backend_task"] == f"{name}-v3"
     for key in ("instruction", "baseline"):
