@@ -77,12 +77,9 @@ def bench_ms(task: str, frames: int, rounds: int) -> dict[tuple[str, int], float
 
 
 def sheet(frames: dict[str, dict[str, np.ndarray]], mad: dict[str, dict[int, float]], out: Path) -> None:
-    import matplotlib
+    from marvl_envs.plotting import subplots
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(len(frames), 3, figsize=(7.5, 2.6 * len(frames)), squeeze=False)
+    fig, axes = subplots(len(frames), 3, figsize=(7.5, 2.6 * len(frames)), squeeze=False)
     for row, (task, pair) in enumerate(frames.items()):
         diff = np.abs(pair["tiny"].astype(int) - pair["egl"]).max(axis=2)
         panels = [(pair["tiny"], "Tiny (default)"), (pair["egl"], "EGL"), (diff, "|Tiny - EGL| (max over RGB)")]
@@ -99,7 +96,6 @@ def sheet(frames: dict[str, dict[str, np.ndarray]], mad: dict[str, dict[int, flo
     fig.tight_layout()
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=80)
-    plt.close(fig)
 
 
 def fidelity(enc: Any, frames: dict[str, dict[str, np.ndarray]]) -> None:

@@ -15,11 +15,9 @@ import csv
 from collections import defaultdict
 from pathlib import Path
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt
 import numpy as np
+
+from marvl_envs.plotting import subplots
 
 ROOT = Path(__file__).resolve().parent.parent
 MODE_ORDER = ("sparse", "dense", "marvl", "clip", "marvl-no-cts")
@@ -69,7 +67,7 @@ def main() -> None:
     panels = sorted(runs, key=lambda k: (k[1] != "default", k))
     cols = min(4, len(panels))
     rows_n = -(-len(panels) // cols)
-    fig, axes = plt.subplots(rows_n, cols, figsize=(4.2 * cols, 3.2 * rows_n), squeeze=False)
+    fig, axes = subplots(rows_n, cols, figsize=(4.2 * cols, 3.2 * rows_n), squeeze=False)
     table = ["| task | mode | seeds (at budget) | final success | steps to 50% |", "|---|---|---|---|---|"]
     for ax, key in zip(axes.flat, panels, strict=False):
         by_mode = runs[key]

@@ -10,19 +10,14 @@ from marvl_envs.goals import load_fixed_goals
 
 
 def contact_sheet(task_name: str, out: Path, root: Path | None = None) -> Path:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from marvl_envs.plotting import subplots
 
     reg = catalog.registry()
     task = reg.tasks[task_name]
     cameras = reg.task_cameras(task_name)
     goals = {c: load_fixed_goals(task, reg.camera(task_name, c), root=root) for c in cameras}
     columns = ["start", *[f"stage {i}: {s.text}" for i, s in enumerate(task.stages)]]
-    fig, axes = plt.subplots(
-        len(cameras), len(columns), figsize=(2.4 * len(columns), 2.5 * len(cameras)), squeeze=False
-    )
+    fig, axes = subplots(len(cameras), len(columns), figsize=(2.4 * len(columns), 2.5 * len(cameras)), squeeze=False)
     for r, cam in enumerate(cameras):
         frames = [goals[cam].start, *goals[cam].stages]
         for c, frame in enumerate(frames):
@@ -40,5 +35,4 @@ def contact_sheet(task_name: str, out: Path, root: Path | None = None) -> Path:
     fig.tight_layout()
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=80)
-    plt.close(fig)
     return out

@@ -56,10 +56,7 @@ def run_demo(
     reward: str = "marvl",
     calibration_steps: int = 500,
 ) -> dict[str, Path]:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from marvl_envs.plotting import subplots
 
     out_dir.mkdir(parents=True, exist_ok=True)
     modes = list(dict.fromkeys([*DEMO_MODES, reward]))
@@ -74,7 +71,7 @@ def run_demo(
     steps = np.arange(1, len(records) + 1)
 
     # reward curves
-    fig, ax = plt.subplots(figsize=(8, 4))
+    fig, ax = subplots(figsize=(8, 4))
     for mode, run in runs.items():
         ax.plot(steps, [r.get("r_vlm", 0.0) for r in run["records"]], label=f"r_vlm ({mode})")
     dense = np.array([r["dense_reward"] for r in records])
@@ -93,15 +90,12 @@ def run_demo(
     fig.tight_layout()
     reward_png = out_dir / f"{env_id}-reward.png"
     fig.savefig(reward_png, dpi=90)
-    plt.close(fig)
 
     # what every camera sees at a few moments of the same rollout
     reg = catalog.registry()
     cameras = [reg.camera(task.name, c) for c in reg.task_cameras(task.name)]
     moments = sorted({0, len(records) // 3, 2 * len(records) // 3, len(records)})
-    fig, axes = plt.subplots(
-        len(cameras), len(moments), figsize=(2.2 * len(moments), 2.3 * len(cameras)), squeeze=False
-    )
+    fig, axes = subplots(len(cameras), len(moments), figsize=(2.2 * len(moments), 2.3 * len(cameras)), squeeze=False)
     sim = base.sim
     for c, moment in enumerate(moments):
         sim.set_state(main["states"][moment])
@@ -119,7 +113,6 @@ def run_demo(
     fig.tight_layout()
     cameras_png = out_dir / f"{env_id}-cameras.png"
     fig.savefig(cameras_png, dpi=80)
-    plt.close(fig)
 
     print(f"{env_id}: {len(records)} steps, success at step {first_success}, backbone {backbone}")
     for mode, run in runs.items():

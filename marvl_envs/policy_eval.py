@@ -89,16 +89,13 @@ def format_table(results: dict[str, dict[str, float]]) -> str:
 
 
 def write_report(results: dict[str, dict[str, float]], env_id: str, model_path: Path, out_dir: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from marvl_envs.plotting import subplots
 
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "camera_eval.json").write_text(
         json.dumps({"env_id": env_id, "model": str(model_path), "results": results}, indent=2)
     )
-    fig, axes = plt.subplots(1, 2, figsize=(9, 3.2))
+    fig, axes = subplots(1, 2, figsize=(9, 3.2))
     names = list(results)
     axes[0].bar(names, [results[c]["success_rate"] for c in names])
     axes[0].set_ylim(0, 1)
@@ -110,4 +107,3 @@ def write_report(results: dict[str, dict[str, float]], env_id: str, model_path: 
     fig.suptitle(f"{env_id}: policy {model_path.name} on every camera")
     fig.tight_layout()
     fig.savefig(out_dir / "camera_eval.png", dpi=90)
-    plt.close(fig)

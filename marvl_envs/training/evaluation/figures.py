@@ -7,14 +7,7 @@ from typing import Any
 
 import numpy as np
 
-
-def _plt() -> Any:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
+from marvl_envs.plotting import subplots
 
 
 def _scaled(values: list[float]) -> np.ndarray:
@@ -25,8 +18,7 @@ def _scaled(values: list[float]) -> np.ndarray:
 
 def reward_curves(task: str, camera: str, trace: dict[str, Any], backbone: str, path: Path) -> Path:
     """Like the paper's Figure 5: ungated modes (min-max scaled) left, gated modes right; stage changes dashed."""
-    plt = _plt()
-    fig, axes = plt.subplots(1, 2, figsize=(12, 4), sharex=True)
+    fig, axes = subplots(1, 2, figsize=(12, 4), sharex=True)
     steps = np.arange(1, len(trace["dense"]) + 1)
     for ax, gated in zip(axes, (False, True), strict=True):
         for mode, curve in trace["modes"].items():
@@ -46,15 +38,13 @@ def reward_curves(task: str, camera: str, trace: dict[str, Any], backbone: str, 
     fig.suptitle(f"{task} / {camera} / {backbone}, seed {trace['seed']}: dashed = stage transition", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=80)
-    plt.close(fig)
     return path
 
 
 def spearman_bars(table: dict[str, dict[str, float]], modes: list[str], backbone: str, path: Path) -> Path:
     """Grouped bars: rows of ``table`` (tasks + mean) x modes, one panel per progress definition."""
-    plt = _plt()
     rows = list(table)
-    fig, axes = plt.subplots(2, 1, figsize=(max(8, 1.1 * len(rows) * 0.9 + 3), 7), sharex=True)
+    fig, axes = subplots(2, 1, figsize=(max(8, 1.1 * len(rows) * 0.9 + 3), 7), sharex=True)
     width = 0.8 / max(1, len(modes))
     x = np.arange(len(rows))
     for ax, key in zip(axes, ("spearman_time", "spearman_dense"), strict=True):
@@ -69,15 +59,13 @@ def spearman_bars(table: dict[str, dict[str, float]], modes: list[str], backbone
     fig.suptitle(f"reward vs progress along oracle trajectories ({backbone})", fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=80)
-    plt.close(fig)
     return path
 
 
 def switch_curves(task: str, camera: str, trace: dict[str, Any], every: int, path: Path) -> Path:
     """Per mode: r_vlm from the fixed camera and with the camera switched every ``every`` steps (bands)."""
-    plt = _plt()
     modes = list(trace["modes"])
-    fig, axes = plt.subplots(1, len(modes), figsize=(3.2 * len(modes), 3.0), squeeze=False)
+    fig, axes = subplots(1, len(modes), figsize=(3.2 * len(modes), 3.0), squeeze=False)
     steps = np.arange(1, len(trace["dense"]) + 1)
     cams = trace["switch_cameras"]
     for ax, mode in zip(axes[0], modes, strict=True):
@@ -93,16 +81,14 @@ def switch_curves(task: str, camera: str, trace: dict[str, Any], every: int, pat
     fig.suptitle(f"{task}: camera switching (grey = other camera), seed {trace['seed']}", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=80)
-    plt.close(fig)
     return path
 
 
 def similarity_heatmap(sep: dict[str, Any], camera: str, backbone: str, path: Path) -> Path:
     """Text-image similarity matrix (rows: goal images, columns: instructions), top-1 accuracy in the title."""
-    plt = _plt()
     m = np.asarray(sep["matrix"], dtype=np.float64)
     n = len(sep["tasks"])
-    fig, ax = plt.subplots(figsize=(1.0 + 0.75 * n + 2, 1.0 + 0.6 * n + 1))
+    fig, ax = subplots(figsize=(1.0 + 0.75 * n + 2, 1.0 + 0.6 * n + 1))
     im = ax.imshow(m, cmap="viridis")
     ax.set_xticks(range(n), sep["tasks"], rotation=45, ha="right", fontsize=8)
     ax.set_yticks(range(n), sep["tasks"], fontsize=8)
@@ -117,5 +103,4 @@ def similarity_heatmap(sep: dict[str, Any], camera: str, backbone: str, path: Pa
     ax.set_title(f"{backbone} / {camera}: image->text top-1 {top1:.2f}", fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=80)
-    plt.close(fig)
     return path

@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from marvl_envs.fileio import atomic_write
+from marvl_envs.plotting import subplots
 from marvl_envs.training.evaluation.report import to_jsonable
 
 METRIC_KEYS = ("silhouette_task", "silhouette_view", "knn_task_accuracy", "knn_view_accuracy")
@@ -173,15 +174,6 @@ def diagonal_accuracy(matrix: np.ndarray) -> float:
 # ---------------------------------------------------------------- figures
 
 
-def _plt() -> Any:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
 def _fmt(value: float | None, digits: int = 3) -> str:
     if value is None or (isinstance(value, float) and math.isnan(value)):
         return "n/a"
@@ -218,11 +210,10 @@ def _plot_tsne(
 ) -> None:
     from matplotlib.lines import Line2D
 
-    plt = _plt()
     colours = _task_colours(len(task_names))
     views = list(np.unique(view))
     marker_of = {v: _MARKERS[i % len(_MARKERS)] for i, v in enumerate(views)}
-    fig, axes = plt.subplots(1, len(panels), figsize=(6.5 * len(panels), 6), squeeze=False)
+    fig, axes = subplots(1, len(panels), figsize=(6.5 * len(panels), 6), squeeze=False)
     for ax, (label, emb, metrics) in zip(axes[0], panels, strict=True):
         xy = _tsne(emb, seed)
         for t in range(len(task_names)):
@@ -249,14 +240,12 @@ def _plot_tsne(
     fig.suptitle("t-SNE of scene embeddings: colour = task, marker = camera view", fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=90, bbox_inches="tight")
-    plt.close(fig)
 
 
 def _plot_similarity(path: Path, panels: Sequence[tuple[str, np.ndarray, float]], task_names: Sequence[str]) -> None:
-    plt = _plt()
     n = len(task_names)
     side = max(4.5, 0.55 * n + 2.5)
-    fig, axes = plt.subplots(1, len(panels), figsize=(side * len(panels) + 1.0, side), squeeze=False)
+    fig, axes = subplots(1, len(panels), figsize=(side * len(panels) + 1.0, side), squeeze=False)
     labels = [textwrap.shorten(name, 28) for name in task_names]
     annotate = n <= 25
     for k, (ax, (label, matrix, diag)) in enumerate(zip(axes[0], panels, strict=True)):
@@ -292,7 +281,6 @@ def _plot_similarity(path: Path, panels: Sequence[tuple[str, np.ndarray, float]]
     fig.suptitle("image-instruction cosine similarity (rows: images' task, columns: instructions)", fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=90, bbox_inches="tight")
-    plt.close(fig)
 
 
 def _check_reconstructions(reconstructions: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -311,9 +299,8 @@ def _check_reconstructions(reconstructions: Mapping[str, np.ndarray]) -> dict[st
 
 
 def _plot_reconstructions(path: Path, rows: Mapping[str, np.ndarray]) -> None:
-    plt = _plt()
     n_cols = max(len(images) for images in rows.values())
-    fig, axes = plt.subplots(len(rows), n_cols, figsize=(1.8 * n_cols + 1.2, 1.9 * len(rows)), squeeze=False)
+    fig, axes = subplots(len(rows), n_cols, figsize=(1.8 * n_cols + 1.2, 1.9 * len(rows)), squeeze=False)
     for r, (key, images) in enumerate(rows.items()):
         for c in range(n_cols):
             ax = axes[r][c]
@@ -328,7 +315,6 @@ def _plot_reconstructions(path: Path, rows: Mapping[str, np.ndarray]) -> None:
     fig.suptitle("scene-view decoder: one row per kind of image", fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=90, bbox_inches="tight")
-    plt.close(fig)
 
 
 # ---------------------------------------------------------------- report
