@@ -15,7 +15,6 @@ targets, Meta-World's task variations) is rendered where it is in *this* episode
 
 from __future__ import annotations
 
-import hashlib
 import io
 import json
 from collections.abc import Sequence
@@ -26,6 +25,7 @@ from typing import Any
 import numpy as np
 
 from marvl_envs import catalog
+from marvl_envs.digest import sha256_image
 from marvl_envs.errors import MarvlError
 from marvl_envs.fileio import atomic_write
 from marvl_envs.registry import CameraSpec, TaskSpec
@@ -53,8 +53,7 @@ def goals_dir() -> Path:
 
 def image_sha256(image: np.ndarray) -> str:
     """Hash of the pixels (not the PNG bytes), so re-encoding an identical image keeps its hash."""
-    arr = np.ascontiguousarray(image, dtype=np.uint8)
-    return hashlib.sha256(repr(arr.shape).encode() + arr.tobytes()).hexdigest()
+    return sha256_image(image)
 
 
 def read_png(path: Path, what: str) -> np.ndarray:

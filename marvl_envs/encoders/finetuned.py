@@ -11,12 +11,13 @@ training. Reward settings: the registry's ``by_backbone`` entry of the base back
 
 from __future__ import annotations
 
-import hashlib
 import json
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from marvl_envs.digest import sha256_json
 
 from .base import BackboneError, BackboneUnavailable
 from .spec import BackboneSpec, get_encoder, register_backbone_kind
@@ -31,7 +32,7 @@ CHECKSUM_KEY = "config_sha256"
 def config_sha256(config: dict[str, Any]) -> str:
     """sha256 of a run's config without its own checksum entry (canonical JSON: sorted keys, no spaces)."""
     body = {k: v for k, v in config.items() if k != CHECKSUM_KEY}
-    return hashlib.sha256(json.dumps(body, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+    return sha256_json(body)
 
 
 def read_finetuned_dir(folder: Path) -> dict[str, Any]:

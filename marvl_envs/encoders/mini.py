@@ -10,7 +10,6 @@ there is no silent fallback to another backbone. torch loads only when an encode
 from __future__ import annotations
 
 import contextlib
-import hashlib
 import json
 import os
 import threading
@@ -19,6 +18,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from marvl_envs.digest import sha256_file
 
 from .base import BackboneError, BackboneUnavailable
 from .spec import BackboneSpec, register_backbone_kind
@@ -38,11 +39,7 @@ def shipped_weights_dir() -> Path:
 
 
 def file_sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
+    return sha256_file(path)
 
 
 @contextlib.contextmanager

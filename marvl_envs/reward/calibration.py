@@ -15,7 +15,6 @@ Example:
 from __future__ import annotations
 
 import glob
-import hashlib
 import json
 import math
 import os
@@ -29,6 +28,7 @@ from typing import Any
 
 import numpy as np
 
+from marvl_envs.digest import sha256_json
 from marvl_envs.errors import MarvlError
 from marvl_envs.fileio import atomic_write
 from marvl_envs.paths import cache_dir
@@ -59,7 +59,7 @@ def _canonical(obj: Any) -> str:
 
 
 def _sha256(obj: Any) -> str:
-    return hashlib.sha256(_canonical(obj).encode("ascii")).hexdigest()
+    return sha256_json(obj, allow_nan=False)  # NaN has no canonical JSON: refuse it rather than hash "NaN"
 
 
 def _reject_constant(name: str) -> None:

@@ -8,7 +8,6 @@ and keys calibration files by everything theta depends on.
 
 from __future__ import annotations
 
-import hashlib
 import os
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -17,6 +16,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from marvl_envs.catalog import env_id
+from marvl_envs.digest import short_digest
 from marvl_envs.goals import GoalFrames, image_sha256
 from marvl_envs.reward.calibration import CalibrationKey, find_calibration, load_calibration
 from marvl_envs.reward.gating import OnlineCalibrator
@@ -141,7 +141,7 @@ class VlmReward:
 
 
 def _digest(items: Sequence[str]) -> str:
-    return hashlib.sha256("\x1f".join(items).encode()).hexdigest()[:16]
+    return short_digest(items, 16)
 
 
 __all__ = ["FrameSetup", "VlmReward"]

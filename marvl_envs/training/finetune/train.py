@@ -31,6 +31,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from marvl_envs.digest import sha256_bytes
 from marvl_envs.encoders import get_encoder
 from marvl_envs.encoders.base import Encoder
 from marvl_envs.encoders.finetuned import CHECKSUM_KEY, FORMAT, config_sha256
@@ -205,10 +206,8 @@ def build_parts(config: FinetuneConfig, data: MultiView, device: str) -> Parts:
 
 
 def _fingerprint(data: MultiView) -> str:
-    import hashlib
-
     blob = json.dumps([im["sha256"] for im in data.manifest["images"]]).encode()
-    return hashlib.sha256(blob).hexdigest()[:16]
+    return sha256_bytes(blob)[:16]
 
 
 def _held_out_cameras(encoder: Encoder, data: MultiView) -> list[str]:

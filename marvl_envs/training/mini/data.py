@@ -14,7 +14,6 @@ direction lies within ``exclude_deg`` of a held-out camera's are rejected, so he
 
 from __future__ import annotations
 
-import hashlib
 import json
 import multiprocessing as mp
 import os
@@ -30,6 +29,7 @@ from typing import Any
 import numpy as np
 
 from marvl_envs import catalog
+from marvl_envs.digest import sha256_bytes
 from marvl_envs.paths import cache_dir
 from marvl_envs.registry import CameraSpec, TaskSpec
 from marvl_envs.sim import BACKENDS
@@ -63,7 +63,7 @@ class CollectConfig:
         """Cache folder name: every field but ``tasks`` (a task's frames do not depend on the others)."""
         fields = {k: v for k, v in asdict(self).items() if k != "tasks"}
         blob = json.dumps({"v": DATA_VERSION, **fields}, sort_keys=True)
-        return hashlib.sha256(blob.encode()).hexdigest()[:12]
+        return sha256_bytes(blob.encode())[:12]
 
 
 @dataclass
