@@ -22,8 +22,9 @@ _env_ids: dict[str, tuple[str, str | None]] = {}  # id -> (task, camera or None 
 
 
 def data_dir(name: str) -> Path:
-    """``registry`` or ``goals``: inside the installed wheel, else at the top of the source tree."""
-    inside = _PACKAGE_DIR / name
+    """``registry`` or ``goals``: inside the installed wheel (``marvl_envs/data/``), else at the top of the
+    source tree."""
+    inside = _PACKAGE_DIR / "data" / name
     if inside.is_dir():
         return inside
     return _PACKAGE_DIR.parent / name

@@ -15,10 +15,10 @@ from typing import TYPE_CHECKING, Any
 
 from marvl_envs import catalog
 from marvl_envs.episode_goals import EpisodeGoals, FixedGoals, GoalSource
-from marvl_envs.registry import CameraSpec, TaskSpec
 from marvl_envs.reward.modes import RewardMode, resolve_params
 from marvl_envs.reward.vlm import FrameSetup, VlmReward
 from marvl_envs.sim import SimOptions, backend
+from marvl_envs.specs import CameraSpec, TaskSpec
 
 if TYPE_CHECKING:
     from marvl_envs.encoders import Encoder

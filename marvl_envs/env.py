@@ -23,18 +23,12 @@ from gymnasium import spaces
 from marvl_envs import catalog
 from marvl_envs.compose import build_encoder, build_vlm_reward, make_adapter
 from marvl_envs.errors import MarvlError, unknown_choice, unknown_option
-from marvl_envs.registry import (
-    GOAL_MODES,
-    GOAL_OBSERVATIONS,
-    RENDER_QUALITIES,
-    REWARD_PARAMS,
-    CameraSpec,
-    camera_from_mapping,
-)
+from marvl_envs.registry import REWARD_PARAMS, camera_from_mapping
 from marvl_envs.reward.modes import RewardMode, get_mode, resolve_params
 from marvl_envs.reward.vlm import FrameSetup
 from marvl_envs.sim import SimOptions, backend
 from marvl_envs.sim.base import SimAdapter
+from marvl_envs.specs import GOAL_MODES, GOAL_OBSERVATIONS, RENDER_QUALITIES, CameraSpec
 
 INVALID_ACTION_POLICIES = ("raise", "clip")
 

@@ -14,8 +14,8 @@ from typing import TYPE_CHECKING
 from marvl_envs.goals import GoalError, GoalFrames, load_fixed_goals, oracle_goal_frames
 
 if TYPE_CHECKING:
-    from marvl_envs.registry import CameraSpec, TaskSpec
     from marvl_envs.sim.base import SimAdapter
+    from marvl_envs.specs import CameraSpec, TaskSpec
 
 
 class FixedGoals:

@@ -28,7 +28,7 @@ from marvl_envs import catalog
 from marvl_envs.digest import sha256_image
 from marvl_envs.errors import MarvlError
 from marvl_envs.fileio import atomic_write
-from marvl_envs.registry import CameraSpec, TaskSpec
+from marvl_envs.specs import CameraSpec, TaskSpec
 
 MANIFEST = "manifest.json"
 # consecutive stage boundaries closer than this many steps would give near-identical goal images

@@ -1,4 +1,4 @@
-"""Load and validate registry files (TOML) into frozen specs.
+"""Load and validate registry files (TOML) into the frozen specs of ``marvl_envs.specs``.
 
 A registry file may declare any of four top-level tables; several files merge into one
 :class:`Registry`, and a duplicate name across files is an error::
@@ -28,6 +28,16 @@ from marvl_envs.errors import MarvlError, RegistryError, closest_first
 from marvl_envs.reward.modes import MODES, RewardParams
 from marvl_envs.sim import BACKENDS as BACKEND_TABLE
 from marvl_envs.sim import PYBULLET_RENDERERS
+from marvl_envs.specs import (
+    CAMERA_KINDS,
+    GOAL_MODES,
+    GOAL_OBSERVATIONS,
+    RENDER_QUALITIES,
+    CameraSpec,
+    StageSpec,
+    SuiteSpec,
+    TaskSpec,
+)
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -36,85 +46,12 @@ else:  # pragma: no cover - exercised on Python 3.10 only
 
 SCHEMA_VERSION = 1
 BACKENDS = tuple(BACKEND_TABLE)  # the backend table (marvl_envs.sim) declares them
-CAMERA_KINDS = ("named", "pose", "orbit")
-GOAL_MODES = ("fixed", "episode")
-RENDER_QUALITIES = ("full", "no-msaa", "fast")
-GOAL_OBSERVATIONS = ("hidden", "visible")  # Meta-World: is obs[-3:] (the goal position) shown
 # reward parameters a registry (and make()) may set; value = expected type. Derived from RewardParams so a new
 # parameter is declared once; ``mode`` is the registry's name for the default reward mode.
 REWARD_PARAMS: dict[str, type | tuple[type, ...]] = {
     "mode": str,
     **{f.name: (int if f.type in (int, "int") else float) for f in fields(RewardParams)},
 }
-
-
-@dataclass(frozen=True)
-class CameraSpec:
-    """One camera of a suite. ``kind``: named (a camera in the model), pose (free camera), orbit (PyBullet)."""
-
-    suite: str
-    name: str
-    kind: str
-    model_camera: str | None = None  # named: the camera's name in the MuJoCo model
-    rotate: int = 0  # degrees to rotate the rendered frame so it is upright (Meta-World corners: 180)
-    position: tuple[float, float, float] | None = None  # pose
-    lookat: tuple[float, float, float] | None = None  # pose
-    fovy: float | None = None  # pose (degrees); None keeps the model's
-    target: tuple[float, float, float] | None = None  # orbit
-    distance: float | None = None  # orbit
-    yaw: float | None = None  # orbit
-    pitch: float | None = None  # orbit
-    roll: float = 0.0  # orbit
-    source: str = ""
-
-    def pose_dict(self) -> dict[str, Any]:
-        """The declared pose as plain data (for manifests and calibration keys)."""
-        keys = {
-            "named": ("model_camera", "rotate"),
-            "pose": ("position", "lookat", "fovy", "rotate"),
-            "orbit": ("target", "distance", "yaw", "pitch", "roll", "rotate"),
-        }[self.kind]
-        pose = {k: getattr(self, k) for k in keys}
-        return {"kind": self.kind, **{k: list(v) if isinstance(v, tuple) else v for k, v in pose.items()}}
-
-
-@dataclass(frozen=True)
-class StageSpec:
-    """A sub-task: its text, how its end is recognised on an oracle rollout, optional user goal image."""
-
-    text: str
-    until: Condition
-    goal: Path | None = None
-
-
-@dataclass(frozen=True)
-class SuiteSpec:
-    name: str
-    backend: str
-    default_camera: str
-    image_size: tuple[int, int]  # (height, width)
-    render_quality: str
-    baseline: str
-    max_episode_steps: int | None = None  # None: the backend's own episode length
-    pybullet_renderer: str = "tiny"  # PyBullet suites: tiny | egl
-    source: str = ""
-
-
-@dataclass(frozen=True)
-class TaskSpec:
-    name: str
-    suite: str
-    backend_task: str
-    instruction: str
-    baseline: str
-    stages: tuple[StageSpec, ...]
-    cameras: tuple[str, ...] | None  # None: every camera of the suite
-    goal_mode: str
-    reward: Mapping[str, Any] = field(default_factory=dict)  # per-task overrides
-    reward_by_backbone: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
-    max_episode_steps: int | None = None  # overrides the suite's
-    source: str = ""
-    tags: tuple[str, ...] = ()  # e.g. "paper": the MARVL paper's Meta-World tasks
 
 
 @dataclass(frozen=True)
@@ -536,3 +473,24 @@ def backend_signals(backend: str, backend_task: str) -> frozenset[str]:
             f"unknown {entry.label} task {backend_task!r}; valid: {closest_first(backend_task, entry.signals)[:8]}"
         )
     return entry.signals[backend_task]
+
+
+__all__ = [  # the specs are re-exported: ``from marvl_envs.registry import TaskSpec`` keeps working
+    "BACKENDS",
+    "CAMERA_KINDS",
+    "GOAL_MODES",
+    "GOAL_OBSERVATIONS",
+    "PYBULLET_RENDERERS",
+    "RENDER_QUALITIES",
+    "REWARD_PARAMS",
+    "SCHEMA_VERSION",
+    "CameraSpec",
+    "Registry",
+    "StageSpec",
+    "SuiteSpec",
+    "TaskSpec",
+    "backend_signals",
+    "camera_from_mapping",
+    "load_file",
+    "load_files",
+]

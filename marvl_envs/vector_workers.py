@@ -36,8 +36,8 @@ import numpy as np
 
 from marvl_envs.env import MarvlEnv, SimStep
 from marvl_envs.errors import MarvlError
-from marvl_envs.registry import CameraSpec
 from marvl_envs.sim.base import SimAdapter
+from marvl_envs.specs import CameraSpec
 
 START_METHODS = ("forkserver", "spawn")  # never fork: see the module docstring
 REPLY_TIMEOUT_S = 600.0  # a worker that answers nothing this long is stuck (one step is ~10-100 ms)

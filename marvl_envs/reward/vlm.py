@@ -26,7 +26,7 @@ from marvl_envs.reward.pipeline import RewardPipeline, StageEmbeddings
 if TYPE_CHECKING:
     from marvl_envs.encoders import Encoder
     from marvl_envs.episode_goals import GoalSource
-    from marvl_envs.registry import CameraSpec, TaskSpec
+    from marvl_envs.specs import CameraSpec, TaskSpec
 
 
 @dataclass(frozen=True)

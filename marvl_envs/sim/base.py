@@ -13,8 +13,8 @@ from typing import Any
 import numpy as np
 from gymnasium import spaces
 
-from marvl_envs.registry import CameraSpec, SuiteSpec, TaskSpec
 from marvl_envs.sim import SimOptions
+from marvl_envs.specs import CameraSpec, SuiteSpec, TaskSpec
 
 
 class SimAdapter(ABC):

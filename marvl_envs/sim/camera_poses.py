@@ -12,7 +12,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from marvl_envs.registry import CameraSpec
+from marvl_envs.specs import CameraSpec
 
 # Held-out camera view directions (unit forward vectors), measured from Meta-World's model after mj_forward;
 # used only to keep random poses away from them. corner3: position (0.9, 0, 1.5), fovy 45.

@@ -29,10 +29,10 @@ import numpy as np
 from gymnasium import spaces
 
 from marvl_envs.errors import MarvlError, unknown_choice
-from marvl_envs.registry import GOAL_OBSERVATIONS, CameraSpec, SuiteSpec, TaskSpec
 from marvl_envs.sim import SimOptions
 from marvl_envs.sim.base import SimAdapter, rotate_upright
 from marvl_envs.sim.metaworld_signals import METAWORLD_SIGNALS, metaworld_signals
+from marvl_envs.specs import GOAL_OBSERVATIONS, CameraSpec, SuiteSpec, TaskSpec
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # headless; must be set before mujoco is first imported
 

@@ -32,8 +32,7 @@ import numpy as np
 from gymnasium import spaces
 
 from marvl_envs.errors import MarvlError, unknown_choice
-from marvl_envs.registry import PYBULLET_RENDERERS, CameraSpec, SuiteSpec, TaskSpec
-from marvl_envs.sim import SimOptions
+from marvl_envs.sim import PYBULLET_RENDERERS, SimOptions
 from marvl_envs.sim.base import SimAdapter, rotate_upright
 from marvl_envs.sim.panda_oracles import (
     PANDA_GYM_IDS,
@@ -42,6 +41,7 @@ from marvl_envs.sim.panda_oracles import (
     make_panda_oracle,
     panda_signals,
 )
+from marvl_envs.specs import CameraSpec, SuiteSpec, TaskSpec
 
 OBSERVATION_FORMS = ("flat", "dict")
 log = logging.getLogger(__name__)

@@ -9,8 +9,8 @@ from typing import Any
 import numpy as np
 
 from marvl_envs import catalog
-from marvl_envs.registry import CameraSpec
 from marvl_envs.reward.modes import MODES, RewardParams
+from marvl_envs.specs import CameraSpec
 from marvl_envs.training.evaluation import metrics as M
 from marvl_envs.training.evaluation.rollouts import CameraReward, Curve, Episode, run_episode, switch_camera
 

@@ -16,9 +16,9 @@ from typing import Any
 import numpy as np
 
 from marvl_envs.goals import load_fixed_goals
-from marvl_envs.registry import CameraSpec, TaskSpec
 from marvl_envs.reward.modes import MODES, RewardParams
 from marvl_envs.reward.pipeline import RewardPipeline, StageEmbeddings
+from marvl_envs.specs import CameraSpec, TaskSpec
 
 ENCODE_BATCH = 64  # frames per encoder call: big enough to amortise the call, small enough to bound memory
 

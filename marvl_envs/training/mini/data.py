@@ -31,9 +31,9 @@ import numpy as np
 from marvl_envs import catalog
 from marvl_envs.digest import sha256_bytes
 from marvl_envs.paths import cache_dir
-from marvl_envs.registry import CameraSpec, TaskSpec
 from marvl_envs.sim import BACKENDS
 from marvl_envs.sim.camera_poses import random_pose
+from marvl_envs.specs import CameraSpec, TaskSpec
 
 DATA_VERSION = 1
 SOURCE_ORACLE, SOURCE_NOISY, SOURCE_RANDOM = 0, 1, 2
