@@ -8,10 +8,10 @@ from typing import Any
 
 import numpy as np
 
+import marvl_envs.training.evaluation.metrics as M
 from marvl_envs import catalog
 from marvl_envs.reward.modes import MODES, RewardParams
 from marvl_envs.specs import CameraSpec
-from marvl_envs.training.evaluation import metrics as M
 from marvl_envs.training.evaluation.rollouts import CameraReward, Curve, Episode, run_episode, switch_camera
 
 EXTRA_AFTER_SUCCESS = 10  # oracle episodes end this many steps after the first success

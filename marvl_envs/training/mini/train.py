@@ -33,10 +33,10 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+import marvl_envs.training.mini.data as data_mod
 from marvl_envs import catalog
 from marvl_envs.encoders.mini_tower import DEFAULT_ARCH, MiniImageTower
 from marvl_envs.fileio import atomic_write
-from marvl_envs.training.mini import data as data_mod
 
 QUICK_TASKS = ("drawer-open", "button-press-topdown", "reach")
 EVAL_SEEDS = (100, 101, 102, 103, 104)  # held out: never collected for training; tools/mini_eval.py uses them
