@@ -14,3 +14,14 @@ bash scripts/setup.sh
 PYTHONPATH=.venv/gymnasium-floor .venv/bin/python -c "import gymnasium; assert gymnasium.__version__ == '1.2.2', gymnasium.__version__"
 PYTHONPATH=.venv/gymnasium-floor .venv/bin/pytest -q -p no:cacheprovider -m "not expensive" \
     tests/test_envs.py tests/test_reward_modes.py tests/test_registry_files.py -k "check or vector or seed or register"
+
+# Ray RLlib (tests/test_rllib.py: PPO on 2 env runners by id string): ray[rllib] 2.61 pins gymnasium 1.2.2, so it
+# gets an overlay too. Only what the venv lacks or has at another version goes in (pip's own dry-run says which),
+# with --no-deps, so torch, numpy and the rest stay the venv's. The timeout keeps a hung Ray from eating CI's time.
+RLLIB_REQUIREMENTS=("ray[rllib]==2.61.0" "gymnasium==1.2.2")
+.venv/bin/python -m pip install -q --dry-run --report .venv/rllib-overlay.json "${RLLIB_REQUIREMENTS[@]}"
+.venv/bin/python -c "import json, sys
+for p in json.load(open(sys.argv[1]))['install']: print(p['metadata']['name'] + '==' + p['metadata']['version'])" \
+    .venv/rllib-overlay.json > .venv/rllib-overlay.txt
+.venv/bin/python -m pip install -q --no-deps --upgrade --target .venv/rllib-overlay -r .venv/rllib-overlay.txt
+PYTHONPATH=.venv/rllib-overlay timeout 600 .venv/bin/pytest -q -p no:cacheprovider -m rllib tests/test_rllib.py
