@@ -31,6 +31,8 @@ import open_clip
 import torch
 from PIL import Image
 
+from marvl_envs.paths import cache_dir
+
 from .base import ENV_RUNTIME, BackboneError, BackboneUnavailable, check_runtime
 from .spec import BackboneSpec
 from .torch_base import TorchEncoder
@@ -59,7 +61,7 @@ def _visual_size(model: torch.nn.Module) -> int:
 
 
 def _cache_root() -> str:
-    return os.environ.get("MARVL_CACHE") or os.path.join(os.path.expanduser("~"), ".cache", "marvl_envs")
+    return str(cache_dir())
 
 
 def _weights_digest(module: torch.nn.Module, *extra: str) -> str:
