@@ -45,7 +45,6 @@ else:  # pragma: no cover - exercised on Python 3.10 only
     import tomli as tomllib
 
 SCHEMA_VERSION = 1
-BACKENDS = tuple(BACKEND_TABLE)  # the backend table (marvl_envs.sim) declares them
 # reward parameters a registry (and make()) may set; value = expected type. Derived from RewardParams so a new
 # parameter is declared once; ``mode`` is the registry's name for the default reward mode.
 REWARD_PARAMS: dict[str, type | tuple[type, ...]] = {
@@ -291,7 +290,7 @@ def _parse_suite(name: str, entry: Mapping[str, Any], where: str) -> SuiteSpec:
         raise RegistryError(f"{where}: {entry_name}.image_size: expected two integers >= 16, got {size}")
     return SuiteSpec(
         name=name,
-        backend=_choice(entry["backend"], BACKENDS, where, f"{entry_name}.backend"),
+        backend=_choice(entry["backend"], BACKEND_TABLE, where, f"{entry_name}.backend"),  # live: plugins add
         default_camera=entry["default_camera"],
         image_size=(int(size[0]), int(size[1])),
         render_quality=_choice(
@@ -476,7 +475,6 @@ def backend_signals(backend: str, backend_task: str) -> frozenset[str]:
 
 
 __all__ = [  # the specs are re-exported: ``from marvl_envs.registry import TaskSpec`` keeps working
-    "BACKENDS",
     "CAMERA_KINDS",
     "GOAL_MODES",
     "GOAL_OBSERVATIONS",

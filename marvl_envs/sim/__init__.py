@@ -178,43 +178,55 @@ PANDA_SIGNALS["flip"] = frozenset((*_PANDA_BASE, "obj_tilt"))
 
 PYBULLET_RENDERERS = ("tiny", "egl")  # README "Render quality"
 
-BACKENDS: Mapping[str, Backend] = MappingProxyType(
-    {
-        "metaworld": Backend(
-            name="metaworld",
-            label="Meta-World",
-            adapter="marvl_envs.sim.metaworld:MetaWorldAdapter",
-            extra="metaworld",
-            requires=("metaworld", "mujoco"),
-            distributions=("metaworld", "mujoco"),
-            camera_kinds=("named", "pose"),
-            pose_keys="position/lookat/fovy",
-            signals=MappingProxyType(dict.fromkeys(METAWORLD_TASKS, METAWORLD_SIGNALS)),
-            oracle="metaworld.policies (the benchmark's scripted policies)",
-            observation_hint="its flat 39-d state only",
-            goal_observations=("hidden", "visible"),
-            max_episode_steps=500,  # Meta-World's own max_path_length: it refuses to step further
+_TABLE: dict[str, Backend] = {
+    "metaworld": Backend(
+        name="metaworld",
+        label="Meta-World",
+        adapter="marvl_envs.sim.metaworld:MetaWorldAdapter",
+        extra="metaworld",
+        requires=("metaworld", "mujoco"),
+        distributions=("metaworld", "mujoco"),
+        camera_kinds=("named", "pose"),
+        pose_keys="position/lookat/fovy",
+        signals=MappingProxyType(dict.fromkeys(METAWORLD_TASKS, METAWORLD_SIGNALS)),
+        oracle="metaworld.policies (the benchmark's scripted policies)",
+        observation_hint="its flat 39-d state only",
+        goal_observations=("hidden", "visible"),
+        max_episode_steps=500,  # Meta-World's own max_path_length: it refuses to step further
+    ),
+    "panda": Backend(
+        name="panda",
+        label="Panda-Gym",
+        adapter="marvl_envs.sim.panda:PandaAdapter",
+        extra="panda",
+        requires=("panda_gym", "pybullet"),
+        distributions=("panda-gym", "pybullet"),
+        camera_kinds=("orbit",),
+        pose_keys="target/distance/yaw/pitch",
+        signals=MappingProxyType({PANDA_GYM_IDS[t]: s for t, s in PANDA_SIGNALS.items()}),
+        oracle="marvl_envs.sim.panda_oracles (scripted controllers)",
+        observations=("flat", "dict"),
+        goal_observation_hint=(
+            "Panda-Gym's desired goal is part of its observation as Panda-Gym defines it "
+            "(leave goal_observation unset, or 'visible')"
         ),
-        "panda": Backend(
-            name="panda",
-            label="Panda-Gym",
-            adapter="marvl_envs.sim.panda:PandaAdapter",
-            extra="panda",
-            requires=("panda_gym", "pybullet"),
-            distributions=("panda-gym", "pybullet"),
-            camera_kinds=("orbit",),
-            pose_keys="target/distance/yaw/pitch",
-            signals=MappingProxyType({PANDA_GYM_IDS[t]: s for t, s in PANDA_SIGNALS.items()}),
-            oracle="marvl_envs.sim.panda_oracles (scripted controllers)",
-            observations=("flat", "dict"),
-            goal_observation_hint=(
-                "Panda-Gym's desired goal is part of its observation as Panda-Gym defines it "
-                "(leave goal_observation unset, or 'visible')"
-            ),
-            pybullet_renderers=PYBULLET_RENDERERS,
-        ),
-    }
-)
+        pybullet_renderers=PYBULLET_RENDERERS,
+    ),
+}
+
+
+BACKENDS: Mapping[str, Backend] = MappingProxyType(_TABLE)  # read-only, and live: register_backend adds to it
+
+
+def register_backend(entry: Backend) -> None:
+    """Add a backend (a plugin's, or a test's fake): registry files may then declare suites of it.
+
+    Refuses a name already in the table, so a plugin cannot silently replace a built-in backend."""
+    if not isinstance(entry, Backend):
+        raise MarvlError(f"register_backend: expected a marvl_envs.sim.Backend, got {type(entry).__name__}")
+    if entry.name in _TABLE:
+        raise MarvlError(f"register_backend: a backend named {entry.name!r} is already in the table")
+    _TABLE[entry.name] = entry
 
 
 def backend(name: str) -> Backend:
@@ -236,4 +248,5 @@ __all__ = [
     "MissingBackendError",
     "SimOptions",
     "backend",
+    "register_backend",
 ]
