@@ -7,6 +7,8 @@ bash scripts/setup.sh
 .venv/bin/ruff format --check marvl_envs tests tools bench examples
 .venv/bin/mypy
 .venv/bin/pytest -q -p no:cacheprovider --durations=20 "$@"
+# the docstring examples (marvl_envs.rllib needs ray: its pass is below)
+.venv/bin/pytest -q -p no:cacheprovider --doctest-modules marvl_envs --ignore=marvl_envs/rllib.py
 
 # The oldest Gymnasium we support (Ray RLlib 2.61 pins 1.2.2): the env, vector and seeding tests against it,
 # through a no-deps overlay so the venv keeps the newest release (1.4) for everything above.
