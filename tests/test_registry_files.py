@@ -18,6 +18,7 @@ import marvl_envs
 from marvl_envs import catalog
 from marvl_envs.errors import RegistryError, UnknownChoiceError
 from marvl_envs.registry import Registry, load_file
+from marvl_envs.sim import BACKENDS
 
 
 def task_toml(name: str, *, extra: str = "", stages: str | None = None, **overrides: str) -> str:
@@ -268,7 +269,8 @@ def test_unknown_backend(write_registry):
         f'[cameras.{suite}.c]\nkind = "pose"\nposition = [1, 0, 1]\nlookat = [0, 0, 0]\n'
     )
     message = assert_rejected(write_registry(text), f"suites.{suite}.backend", "'isaac'")
-    assert set(listed_after(message, "expected one of")) == {"metaworld", "panda"}
+    # the backend table's names (tests/fake_sim.py may have added its fake backend in this process)
+    assert set(listed_after(message, "expected one of")) == set(BACKENDS) >= {"metaworld", "panda"}
 
 
 def test_suite_default_camera_not_declared(write_registry):
