@@ -11,6 +11,7 @@ from pathlib import Path
 import gymnasium as gym
 
 from marvl_envs.errors import RegistryError
+from marvl_envs.paths import cache_dir as _cache_dir
 from marvl_envs.registry import Registry, load_files
 
 ENTRY_POINT = "marvl_envs.env:MarvlEnv"
@@ -32,8 +33,6 @@ def data_dir(name: str) -> Path:
 
 def cache_dir() -> Path:
     """See :func:`marvl_envs.paths.cache_dir`."""
-    from marvl_envs.paths import cache_dir as _cache_dir
-
     return _cache_dir()
 
 

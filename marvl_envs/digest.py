@@ -28,10 +28,14 @@ def sha256_file(path: str | os.PathLike[str]) -> str:
     return h.hexdigest()
 
 
+def canonical_json(obj: Any, *, allow_nan: bool = True) -> str:
+    """Sorted keys, no spaces, ASCII: equal data gives equal text whatever the key order."""
+    return json.dumps(obj, sort_keys=True, separators=(",", ":"), ensure_ascii=True, allow_nan=allow_nan)
+
+
 def sha256_json(obj: Any, *, allow_nan: bool = True) -> str:
-    """Of canonical JSON (sorted keys, no spaces, ASCII): equal data gives equal digests whatever the key order."""
-    text = json.dumps(obj, sort_keys=True, separators=(",", ":"), ensure_ascii=True, allow_nan=allow_nan)
-    return sha256_bytes(text.encode("ascii"))
+    """Of :func:`canonical_json`."""
+    return sha256_bytes(canonical_json(obj, allow_nan=allow_nan).encode("ascii"))
 
 
 def sha256_image(image: np.ndarray) -> str:
@@ -45,4 +49,4 @@ def short_digest(items: Sequence[str], length: int = 16) -> str:
     return sha256_bytes("\x1f".join(items).encode())[:length]
 
 
-__all__ = ["sha256_bytes", "sha256_file", "sha256_image", "sha256_json", "short_digest"]
+__all__ = ["canonical_json", "sha256_bytes", "sha256_file", "sha256_image", "sha256_json", "short_digest"]

@@ -38,6 +38,7 @@ class EpisodeGoals:
     """Goal images of this episode's own initial state, rendered by the oracle in a scratch simulator."""
 
     mode = "episode"
+    frames = None  # no fixed images: they are rendered for each episode
 
     def __init__(self, task: TaskSpec, camera: CameraSpec, make_scratch: Callable[[], SimAdapter]) -> None:
         self.task, self.camera, self._make_scratch = task, camera, make_scratch

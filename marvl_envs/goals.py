@@ -51,9 +51,7 @@ def goals_dir() -> Path:
     return catalog.data_dir("goals")
 
 
-def image_sha256(image: np.ndarray) -> str:
-    """Hash of the pixels (not the PNG bytes), so re-encoding an identical image keeps its hash."""
-    return sha256_image(image)
+image_sha256 = sha256_image  # of the pixels, not the PNG bytes (manifests record it)
 
 
 def read_png(path: Path, what: str) -> np.ndarray:

@@ -38,8 +38,7 @@ def shipped_weights_dir() -> Path:
     return Path(__file__).resolve().parent.parent / "weights" / "mini"
 
 
-def file_sha256(path: Path) -> str:
-    return sha256_file(path)
+file_sha256 = sha256_file  # the name the weights' config.json check and the training code use
 
 
 @contextlib.contextmanager

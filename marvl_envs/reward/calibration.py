@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from marvl_envs.digest import sha256_json
+from marvl_envs.digest import canonical_json, sha256_json
 from marvl_envs.errors import MarvlError
 from marvl_envs.fileio import atomic_write
 from marvl_envs.paths import cache_dir
@@ -55,7 +55,7 @@ class CalibrationStale(CalibrationError):
 
 
 def _canonical(obj: Any) -> str:
-    return json.dumps(obj, sort_keys=True, separators=(",", ":"), ensure_ascii=True, allow_nan=False)
+    return canonical_json(obj, allow_nan=False)
 
 
 def _sha256(obj: Any) -> str:

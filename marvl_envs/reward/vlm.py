@@ -66,8 +66,7 @@ class VlmReward:
         self.text_emb, self.baseline_emb = embedded[:-1], embedded[-1]
         self.episode_goals_reached = self.n_stages
         # fixed goals are encoded once here; episode goals at every reset (zeros until the first)
-        fixed = getattr(goals, "frames", None)
-        goal_emb = self._encode_goals(fixed) if fixed is not None else np.zeros_like(self.text_emb)
+        goal_emb = self._encode_goals(goals.frames) if goals.frames is not None else np.zeros_like(self.text_emb)
         if calibration == "auto":
             calibration = find_calibration(self.calibration_key())
         if calibration is not None:
@@ -113,9 +112,8 @@ class VlmReward:
         }
         if frames.pybullet_renderer != "tiny":  # keyed only when not Tiny, so files made before the choice stay valid
             params["pybullet_renderer"] = frames.pybullet_renderer
-        fixed = getattr(self.goals, "frames", None)
-        if fixed is not None:
-            params["goal_images"] = _digest([image_sha256(g) for g in fixed.stages])
+        if self.goals.frames is not None:
+            params["goal_images"] = _digest([image_sha256(g) for g in self.goals.frames.stages])
         return CalibrationKey(task.name, camera.name, self.backbone, self.mode.name, params)
 
     # --- episode -------------------------------------------------------------------------------------------------

@@ -161,7 +161,7 @@ def collect_task(task_name: str, config: CollectConfig) -> dict[str, Any]:
     out = TaskFrames()
     stats: dict[str, float] = {"episodes": 0, "failed_episodes": 0, "dropped_frames": 0}
     # Panda-Gym's 50-step episodes (and its slow renders): a fixed number of frames per episode, fewer random ones
-    is_panda = adapter.max_episode_steps <= 100
+    short_episodes = adapter.max_episode_steps <= 100
     t0 = time.perf_counter()
     try:
         for si, seed in enumerate(config.seeds):
@@ -170,7 +170,7 @@ def collect_task(task_name: str, config: CollectConfig) -> dict[str, Any]:
             oracle = adapter.make_oracle()
             limit = adapter.max_episode_steps
             stride = config.frame_stride
-            if is_panda:  # short episodes and slow renders: a fixed number of frames per episode
+            if short_episodes:  # short episodes and slow renders: a fixed number of frames per episode
                 stride = max(1, limit // max(1, config.panda_frames_per_episode))
             phase = int(rng.integers(stride))
             pending: list[tuple[int, int]] = []  # (frame index, step)
@@ -210,7 +210,7 @@ def collect_task(task_name: str, config: CollectConfig) -> dict[str, Any]:
         for e in range(config.random_episodes):
             seed = int(config.seeds[e % len(config.seeds)])
             adapter.reset(seed)
-            n_frames = max(1, config.random_steps // (config.frame_stride * (3 if is_panda else 1)))
+            n_frames = max(1, config.random_steps // (config.frame_stride * (3 if short_episodes else 1)))
             record_at = set(np.linspace(0, config.random_steps, n_frames, dtype=int).tolist())
             for step in range(config.random_steps + 1):
                 if step > 0:
