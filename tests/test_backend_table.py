@@ -91,5 +91,5 @@ def test_options_a_backend_lacks_are_refused_before_its_simulator_is_imported():
 def test_options_each_backend_has_pass_and_unknown_backends_are_named():
     backend("metaworld").check_options(SimOptions(goal_observation="visible"))
     backend("panda").check_options(SimOptions(observation="dict", pybullet_renderer="tiny"))
-    with pytest.raises(MarvlError, match=r"backend.*'kitchen'"):
-        backend("kitchen")
+    with pytest.raises(MarvlError, match=r"backend.*'isaac-lab'"):
+        backend("isaac-lab")

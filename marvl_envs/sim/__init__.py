@@ -178,6 +178,35 @@ PANDA_SIGNALS["flip"] = frozenset((*_PANDA_BASE, "obj_tilt"))
 
 PYBULLET_RENDERERS = ("tiny", "egl")  # README "Render quality"
 
+# Gymnasium-Robotics Fetch (MuJoCo): the same privileged quantities as Panda-Gym's arm tasks
+FETCH_TASKS = ("reach", "push", "slide", "pick-and-place")
+FETCH_GYM_IDS: dict[str, str] = {
+    t: f"Fetch{n}-v4" for t, n in zip(FETCH_TASKS, ("Reach", "Push", "Slide", "PickAndPlace"), strict=True)
+}
+FETCH_SIGNALS = frozenset(_PANDA_BASE)
+
+# Gymnasium-Robotics Franka Kitchen (MuJoCo): its 7 subtasks (kitchen_env.OBS_ELEMENT_GOALS); a backend task is
+# one subtask or several joined by "+" (completed in any order, as FrankaKitchen-v1's tasks_to_complete)
+KITCHEN_SUBTASKS = (
+    "microwave", "kettle", "light switch", "slide cabinet", "hinge cabinet", "bottom burner", "top burner",
+)  # fmt: skip
+KITCHEN_COMPLETE = ("microwave", "kettle", "light switch", "slide cabinet")  # D4RL's "complete" order
+
+
+def kitchen_signal_name(subtask: str, what: str) -> str:
+    """``light switch`` + ``done`` -> ``light_switch_done`` (condition names are identifiers)."""
+    return f"{subtask.replace(' ', '_')}_{what}"
+
+
+# per subtask: <s>_done (completed this episode: joint error < BONUS_THRESH), <s>_dist (joint-space error to its
+# goal), tcp_to_<s> (gripper to the part the arm acts on); success = every subtask of the task done
+KITCHEN_SIGNALS = frozenset(
+    ("success", "tasks_done", "step")
+    + tuple(kitchen_signal_name(s, w) for s in KITCHEN_SUBTASKS for w in ("done", "dist"))
+    + tuple(f"tcp_to_{s.replace(' ', '_')}" for s in KITCHEN_SUBTASKS)
+)
+KITCHEN_BACKEND_TASKS = (*KITCHEN_SUBTASKS, "+".join(KITCHEN_COMPLETE))
+
 _TABLE: dict[str, Backend] = {
     "metaworld": Backend(
         name="metaworld",
@@ -212,6 +241,37 @@ _TABLE: dict[str, Backend] = {
         ),
         pybullet_renderers=PYBULLET_RENDERERS,
     ),
+    "fetch": Backend(
+        name="fetch",
+        label="Gymnasium-Robotics Fetch",
+        adapter="marvl_envs.sim.fetch:FetchAdapter",
+        extra="robotics",
+        requires=("gymnasium_robotics", "mujoco"),
+        distributions=("gymnasium-robotics", "mujoco"),
+        camera_kinds=("named", "pose"),
+        pose_keys="position/lookat/fovy",
+        signals=MappingProxyType(dict.fromkeys(FETCH_GYM_IDS.values(), FETCH_SIGNALS)),
+        oracle="marvl_envs.sim.fetch_oracles (scripted controllers)",
+        observations=("flat", "dict"),
+        goal_observation_hint=(
+            "Fetch's desired goal is part of its observation as Gymnasium-Robotics defines it "
+            "(leave goal_observation unset, or 'visible')"
+        ),
+    ),
+    "kitchen": Backend(
+        name="kitchen",
+        label="Gymnasium-Robotics Franka Kitchen",
+        adapter="marvl_envs.sim.kitchen:KitchenAdapter",
+        extra="robotics",
+        requires=("gymnasium_robotics", "mujoco"),
+        distributions=("gymnasium-robotics", "mujoco"),
+        camera_kinds=("named", "pose"),
+        pose_keys="position/lookat/fovy",
+        signals=MappingProxyType(dict.fromkeys(KITCHEN_BACKEND_TASKS, KITCHEN_SIGNALS)),
+        oracle="marvl_envs.sim.kitchen (IK to each part, then its joints set to their goal values)",
+        observations=("flat", "dict"),
+        observation_hint="flat: the 59-d state; dict: observation/achieved_goal/desired_goal",
+    ),
 }
 
 
@@ -238,6 +298,12 @@ def backend(name: str) -> Backend:
 
 __all__ = [
     "BACKENDS",
+    "FETCH_GYM_IDS",
+    "FETCH_SIGNALS",
+    "FETCH_TASKS",
+    "KITCHEN_COMPLETE",
+    "KITCHEN_SIGNALS",
+    "KITCHEN_SUBTASKS",
     "METAWORLD_SIGNALS",
     "METAWORLD_TASKS",
     "PANDA_GYM_IDS",
@@ -248,5 +314,6 @@ __all__ = [
     "MissingBackendError",
     "SimOptions",
     "backend",
+    "kitchen_signal_name",
     "register_backend",
 ]

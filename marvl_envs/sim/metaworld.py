@@ -15,118 +15,31 @@ Facts about metaworld 3.1.1 this adapter exists to handle:
 
 from __future__ import annotations
 
-import atexit
-import contextlib
-import importlib.util
-import math
 import os
-import sys
-import weakref
 from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 from gymnasium import spaces
 
-from marvl_envs.errors import MarvlError, unknown_choice
+from marvl_envs.errors import unknown_choice
 from marvl_envs.sim import SimOptions
-from marvl_envs.sim.base import SimAdapter, rotate_upright
+from marvl_envs.sim.base import SimAdapter
 from marvl_envs.sim.metaworld_signals import METAWORLD_SIGNALS, metaworld_signals
+from marvl_envs.sim.mujoco_frames import (  # noqa: F401  (RENDER_SETTINGS, free_camera: re-exported for tests)
+    RENDER_SETTINGS,
+    MujocoFrames,
+    check_display,
+    free_camera,
+    physics_state,
+    restore_physics,
+)
 from marvl_envs.specs import GOAL_OBSERVATIONS, CameraSpec, SuiteSpec, TaskSpec
 
-os.environ.setdefault("MUJOCO_GL", "egl")  # headless; must be set before mujoco is first imported
+os.environ.setdefault("MUJOCO_GL", "egl")  # headless; before metaworld first imports mujoco
 
 import mujoco
 from metaworld.env_dict import ALL_V3_ENVIRONMENTS
-
-# render quality -> (MSAA samples off, shadows off, reflections off); see README "Render quality"
-RENDER_SETTINGS = {
-    "full": (False, False, False),
-    "no-msaa": (True, False, False),
-    "fast": (True, True, True),
-}
-
-
-_LIVE_ADAPTERS: weakref.WeakSet[MetaWorldAdapter] = weakref.WeakSet()
-_exit_hook_installed = False
-
-
-def _close_renderers() -> None:
-    # free GL contexts while EGL is still initialised; at interpreter teardown their __del__ raises
-    for adapter in list(_LIVE_ADAPTERS):
-        adapter.close_renderer()
-
-
-def _install_exit_hook() -> None:
-    # installed after mujoco's own EGL atexit (which runs on first context creation): atexit runs
-    # hooks last-in first-out, so ours then runs before EGL is terminated
-    global _exit_hook_installed
-    if not _exit_hook_installed:
-        atexit.register(_close_renderers)
-        _exit_hook_installed = True
-
-
-def _preload_triton() -> None:
-    """Load triton's native library before the first GL context, if triton is installed.
-
-    Mesa's software EGL (llvmpipe) and triton's libtriton each carry LLVM; loading libtriton after an
-    EGL context exists segfaults the process. torch loads triton lazily (open_clip -> torchvision ->
-    torch._dynamo), i.e. when a VLM env is made after a frame was rendered, so load it first (0.2 s).
-    """
-    if "triton" in sys.modules or importlib.util.find_spec("triton") is None:
-        return
-    with contextlib.suppress(Exception):  # a broken triton install is torch's problem, not rendering's
-        importlib.import_module("triton._C.libtriton")
-
-
-def _match_gl_backend() -> None:
-    """Make mujoco's GL backend the headless one MUJOCO_GL names, if mujoco chose another.
-
-    mujoco fixes ``gl_context.GLContext`` from MUJOCO_GL when it is first imported. A client that
-    imports mujoco before marvl_envs (``import torchrl.envs`` does, probing for ``mujoco.mjx``) gets
-    GLFW, which needs a display, although marvl_envs has set MUJOCO_GL=egl since. ``mujoco.Renderer``
-    reads ``gl_context.GLContext`` when it is constructed, so pointing it at the named backend here
-    is enough. Any other MUJOCO_GL (glfw, glx, ...) was the user's choice and is left alone.
-    """
-    backend = os.environ.get("MUJOCO_GL", "").lower().strip()
-    if backend not in ("egl", "osmesa"):
-        return
-    gl_context: Any = mujoco.gl_context
-    current = getattr(gl_context, "GLContext", None)  # absent when mujoco was imported with MUJOCO_GL=disable
-    if getattr(current, "__module__", None) != f"mujoco.{backend}":
-        gl_context.GLContext = importlib.import_module(f"mujoco.{backend}").GLContext
-
-
-_DISPLAY_BACKENDS = ("glfw", "glx")  # MUJOCO_GL values that open a (hidden) window, so need a display server
-
-
-def _check_display() -> None:
-    """Refuse a windowed GL backend on a machine without a display at make, not at the first frame.
-
-    Without this, mujoco.Renderer fails inside its constructor at the first reset (and its __del__ then
-    prints "Exception ignored in Renderer.__del__"), long after the env was made.
-    """
-    backend = os.environ.get("MUJOCO_GL", "").lower().strip()
-    if backend in _DISPLAY_BACKENDS and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
-        raise MarvlError(
-            f"MUJOCO_GL={os.environ['MUJOCO_GL']!r} renders through a window, and this process has no display "
-            "(DISPLAY and WAYLAND_DISPLAY are unset): unset MUJOCO_GL (marvl_envs then renders headless through "
-            "EGL) or set MUJOCO_GL=egl (or osmesa) before importing marvl_envs"
-        )
-
-
-class _Renderer(mujoco.Renderer):
-    """mujoco.Renderer whose close() also works when its constructor failed half-way (no GL context).
-
-    mujoco's own close() then reads attributes that were never set, so its __del__ prints "Exception
-    ignored in Renderer.__del__" under the real error; this one frees what was made and nothing else.
-    """
-
-    def close(self) -> None:
-        for name in ("_gl_context", "_mjr_context"):
-            if not hasattr(self, name):
-                setattr(self, name, None)
-        super().close()
 
 
 def metaworld_task_names() -> list[str]:
@@ -150,7 +63,7 @@ class MetaWorldAdapter(SimAdapter):
         goal_observation: str = "hidden",
     ) -> None:
         super().__init__(task, suite, camera, image_size)
-        _check_display()
+        check_display()
         if goal_observation not in GOAL_OBSERVATIONS:
             raise unknown_choice("goal_observation", goal_observation, GOAL_OBSERVATIONS)
         self.goal_observation = goal_observation
@@ -174,13 +87,12 @@ class MetaWorldAdapter(SimAdapter):
         self.action_space = spaces.Box(-1.0, 1.0, shape=self.env.action_space.shape, dtype=np.float32)
         self.signal_names = METAWORLD_SIGNALS
         self.render_quality = render_quality
-        self._renderer: mujoco.Renderer | None = None
+        self.frames = MujocoFrames(self.env.model, self.env.data, image_size, render_quality)
         self._obs = np.zeros(dim)
         self._init_obs = np.zeros(dim)
         self._info: dict[str, Any] = {}
         self._steps = 0
         self._seeded = False
-        _LIVE_ADAPTERS.add(self)
 
     # --- episode -------------------------------------------------------------------------------------------------
     def reset(self, seed: int | None, fresh: bool = False) -> tuple[np.ndarray, dict[str, Any]]:
@@ -231,62 +143,16 @@ class MetaWorldAdapter(SimAdapter):
         return metaworld_signals(self.env, self._obs, self._info, self._init_obs, self._steps)
 
     # --- rendering -----------------------------------------------------------------------------------------------
-    def _make_renderer(self) -> mujoco.Renderer:
-        msaa_off, _, _ = RENDER_SETTINGS[self.render_quality]
-        if msaa_off:  # read when the GL context is made, so set before the renderer exists
-            self.env.model.vis.quality.offsamples = 0
-        height, width = self.image_size
-        # the offscreen buffer bounds the frame size; grow it (model option) rather than fail
-        self.env.model.vis.global_.offwidth = max(self.env.model.vis.global_.offwidth, width)
-        self.env.model.vis.global_.offheight = max(self.env.model.vis.global_.offheight, height)
-        try:
-            _match_gl_backend()
-            return _Renderer(self.env.model, height, width)
-        except Exception as exc:  # pragma: no cover - depends on the machine's GL stack
-            backend = getattr(getattr(mujoco.gl_context, "GLContext", None), "__module__", None)
-            raise RuntimeError(
-                f"MuJoCo could not create an offscreen renderer with MUJOCO_GL={os.environ.get('MUJOCO_GL')!r} "
-                f"(GL backend in use: {backend}): {exc}. mujoco picks its GL backend from MUJOCO_GL when it is "
-                "first imported, so if mujoco was imported before marvl_envs set MUJOCO_GL, set MUJOCO_GL before "
-                "importing either. On a headless machine install Mesa's EGL (apt-get install libegl1 "
-                "libgl1-mesa-dri) or set MUJOCO_GL=osmesa (apt-get install libosmesa6) before importing marvl_envs."
-            ) from exc
-
     def render(self, camera: CameraSpec | None = None) -> np.ndarray:
-        camera = camera or self.camera
-        if self._renderer is None:
-            _preload_triton()
-            self._renderer = self._make_renderer()
-            _install_exit_hook()
-        model = self.env.model
-        if camera.kind == "named":
-            self._renderer.update_scene(self.env.data, camera=camera.model_camera)
-        elif camera.kind == "pose":
-            saved_fovy = float(model.vis.global_.fovy)
-            if camera.fovy is not None:
-                model.vis.global_.fovy = camera.fovy
-            self._renderer.update_scene(self.env.data, camera=free_camera(camera))
-            model.vis.global_.fovy = saved_fovy
-        else:
-            raise ValueError(f"camera {camera.name!r}: kind {camera.kind!r} is not a MuJoCo camera (named or pose)")
-        _, shadows_off, reflections_off = RENDER_SETTINGS[self.render_quality]
-        # scene flags are reset by every update_scene, so set them after it
-        self._renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = not shadows_off
-        self._renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = not reflections_off
-        frame = self._renderer.render()
-        return rotate_upright(frame, camera.rotate)
+        return self.frames.render(camera or self.camera)
 
     # --- state ---------------------------------------------------------------------------------------------------
     def get_state(self) -> dict[str, Any]:
-        spec = mujoco.mjtState.mjSTATE_INTEGRATION
-        state = np.empty(mujoco.mj_stateSize(self.env.model, spec))
-        mujoco.mj_getState(self.env.model, self.env.data, state, spec)
+        state = physics_state(self.env.model, self.env.data)
         return {"physics": state, "obs": self._obs.copy(), "info": dict(self._info), "steps": self._steps}
 
     def set_state(self, state: dict[str, Any]) -> None:
-        spec = mujoco.mjtState.mjSTATE_INTEGRATION
-        mujoco.mj_setState(self.env.model, self.env.data, state["physics"], spec)
-        mujoco.mj_forward(self.env.model, self.env.data)
+        restore_physics(self.env.model, self.env.data, state["physics"])
         self._obs, self._info, self._steps = state["obs"].copy(), dict(state["info"]), state["steps"]
 
     def backend_version(self) -> str:
@@ -295,27 +161,8 @@ class MetaWorldAdapter(SimAdapter):
         return f"metaworld {version('metaworld')}, mujoco {mujoco.__version__}"
 
     def close_renderer(self) -> None:
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
+        self.frames.close()
 
     def close(self) -> None:
         self.close_renderer()
         self.env.close()
-
-
-def free_camera(camera: CameraSpec) -> mujoco.MjvCamera:
-    """A MuJoCo free camera at ``camera.position`` looking at ``camera.lookat``."""
-    assert camera.position is not None and camera.lookat is not None
-    position, lookat = np.asarray(camera.position), np.asarray(camera.lookat)
-    forward = lookat - position
-    distance = float(np.linalg.norm(forward))
-    forward /= distance
-    cam = mujoco.MjvCamera()
-    cam.type = mujoco.mjtCamera.mjCAMERA_FREE
-    cam.lookat[:] = lookat
-    cam.distance = distance
-    # MuJoCo places a free camera at lookat - distance * (cos el cos az, cos el sin az, sin el)
-    cam.azimuth = math.degrees(math.atan2(forward[1], forward[0]))
-    cam.elevation = math.degrees(math.asin(np.clip(forward[2], -1.0, 1.0)))
-    return cam
