@@ -345,6 +345,11 @@ def test_dense_reward_is_the_backends(make_env, env_id):
         assert rs == float(info_s["is_success"]) == info_s["r_task"]
         d_rewards.append(rd)
         s_rewards.append(rs)
+    if backend_of(env_id) == "kitchen":
+        # Franka Kitchen's own reward counts the subtasks completed on a step: 0 under random actions
+        # (tests/test_kitchen.py checks it on the oracle's rollout)
+        assert set(d_rewards) == {0.0}
+        return
     assert d_rewards != s_rewards
     assert len(set(d_rewards)) > 1  # shaped, not a constant
 
