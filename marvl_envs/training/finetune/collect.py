@@ -187,7 +187,8 @@ def sample_views(config: CollectConfig) -> dict[str, list[CameraSpec]]:
         rng = _rng(config, "views", suite)
         kinds = BACKENDS[reg.suites[suite].backend].camera_kinds
         held_out, exclude = config.held_out_cameras, config.exclude_deg
-        cams = [random_pose(rng, suite, kinds, held_out, exclude) for _ in range(config.views)]
+        declared = list(reg.cameras.get(suite, {}).values())
+        cams = [random_pose(rng, suite, kinds, held_out, exclude, declared) for _ in range(config.views)]
         out[suite] = [replace(cam, name=f"view{k}") for k, cam in enumerate(cams)]
     return out
 

@@ -54,7 +54,7 @@ class CollectConfig:
     random_steps: int = 40
     extra_steps: int = 6  # oracle steps kept after the last stage ended (labelled progress 1)
     image_size: int = 64  # stored frame size (the tower's input size)
-    held_out_cameras: tuple[str, ...] = ("corner3",)
+    held_out_cameras: tuple[str, ...] = ("corner3", "right")  # Meta-World corner3, Franka Kitchen right
     exclude_deg: float = 20.0
     seed: int = 0
     panda_frames_per_episode: int = 12  # PyBullet renders cost ~4x MuJoCo's: fewer frames per episode
@@ -122,20 +122,22 @@ def stage_progress(t: int, boundaries: Sequence[int], n_stages: int) -> tuple[in
 
 # --- one task ----------------------------------------------------------------------------------------------------
 def _pick_camera(
-    rng: np.random.Generator, config: CollectConfig, suite: str, backend: str, named: list[CameraSpec]
-) -> tuple[CameraSpec, int]:
+    rng: np.random.Generator, config: CollectConfig, suite: str, backend: str, named: list[CameraSpec],
+    declared: Sequence[CameraSpec],
+) -> tuple[CameraSpec, int]:  # fmt: skip
     if not named or rng.random() < config.random_view_fraction:
         kinds = BACKENDS[backend].camera_kinds
-        return random_pose(rng, suite, kinds, config.held_out_cameras, config.exclude_deg), RANDOM_POSE
+        held_out, exclude = config.held_out_cameras, config.exclude_deg
+        return random_pose(rng, suite, kinds, held_out, exclude, declared), RANDOM_POSE
     i = int(rng.integers(len(named)))
     return named[i], i
 
 
 def _record(
     out: TaskFrames, adapter: Any, rng: np.random.Generator, config: CollectConfig, named: list[CameraSpec],
-    backend: str, seed: int, step: int, source: int,
+    declared: list[CameraSpec], backend: str, seed: int, step: int, source: int,
 ) -> int:  # fmt: skip
-    cam, index = _pick_camera(rng, config, adapter.task.suite, backend, named)
+    cam, index = _pick_camera(rng, config, adapter.task.suite, backend, named, declared)
     out.frames.append(adapter.render(cam))
     out.camera.append(index)
     out.pose.append(_pose_vector(cam))
@@ -155,6 +157,7 @@ def collect_task(task_name: str, config: CollectConfig) -> dict[str, Any]:
     suite = reg.suites[task.suite]
     named_names = [c for c in reg.task_cameras(task_name) if c not in config.held_out_cameras]
     named = [reg.camera(task_name, c) for c in named_names]
+    declared = [reg.camera(task_name, c) for c in reg.task_cameras(task_name)]  # random poses ban the held-out
     rng = task_rng(config, task_name)
     adapter = make_adapter(task, reg.camera(task_name, None), suite.image_size, suite.render_quality, "flat")
     n_stages = len(task.stages)
@@ -175,7 +178,9 @@ def collect_task(task_name: str, config: CollectConfig) -> dict[str, Any]:
             phase = int(rng.integers(stride))
             pending: list[tuple[int, int]] = []  # (frame index, step)
             if phase == 0:
-                pending.append((_record(out, adapter, rng, config, named, suite.backend, seed, 0, int(noise > 0)), 0))
+                pending.append(
+                    (_record(out, adapter, rng, config, named, declared, suite.backend, seed, 0, int(noise > 0)), 0)
+                )
             boundaries: list[int] = []
             extra = 0
             for step in range(1, limit + 1):
@@ -188,7 +193,7 @@ def collect_task(task_name: str, config: CollectConfig) -> dict[str, Any]:
                     boundaries.append(step)
                 # the goal frame of each stage is always kept: it anchors progress 1
                 if step % stride == phase or (boundaries and boundaries[-1] == step):
-                    idx = _record(out, adapter, rng, config, named, suite.backend, seed, step, int(noise > 0))
+                    idx = _record(out, adapter, rng, config, named, declared, suite.backend, seed, step, int(noise > 0))
                     pending.append((idx, step))
                 if len(boundaries) == n_stages:
                     extra += 1
@@ -216,7 +221,7 @@ def collect_task(task_name: str, config: CollectConfig) -> dict[str, Any]:
                 if step > 0:
                     adapter.step(rng.uniform(-1.0, 1.0, size=adapter.action_space.shape).astype(np.float32))
                 if step in record_at:
-                    _record(out, adapter, rng, config, named, suite.backend, seed, step, SOURCE_RANDOM)
+                    _record(out, adapter, rng, config, named, declared, suite.backend, seed, step, SOURCE_RANDOM)
                     out.stage.append(0)
                     out.progress.append(0.0)
     finally:
