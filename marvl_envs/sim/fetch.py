@@ -1,0 +1,195 @@
+"""Gymnasium-Robotics Fetch (MuJoCo) adapter: Reach, Push, Slide, PickAndPlace with our own upright frames.
+
+The backend env (``gymnasium_robotics``' ``MujocoFetch*Env``, made with no render mode) is held by
+composition; frames come from :class:`~marvl_envs.sim.mujoco_frames.MujocoFrames`, as Meta-World's do,
+so ``render_quality`` applies. Facts about gymnasium-robotics 1.4.2 this adapter handles:
+
+- The red goal sphere (site ``target0``) is moved to the goal only by the env's ``_render_callback``, which
+  its own ``render()`` calls; we render ourselves, so the adapter places it after every reset and
+  ``set_state`` (else every frame shows it at its model position, under the table).
+- ``reset(seed=)`` reseeds ``np_random`` and ``_reset_sim`` starts from ``mj_resetData``, so a seeded reset
+  does not depend on earlier episodes (no rebuild needed, unlike Panda's PyBullet).
+- Its observations are float64; ours are float32: ``flat`` = ``[observation, desired_goal]``, ``dict`` =
+  the backend's Dict with float32 Boxes.
+
+Signals (the Panda vocabulary, ``FETCH_SIGNALS``) are computed from the observation the backend returned
+(grip site ``robot0:grip``, object site ``object0``, finger joints), so a restored state gives them exactly.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+
+from marvl_envs.errors import unknown_choice
+from marvl_envs.sim import FETCH_GYM_IDS, FETCH_SIGNALS, SimOptions
+from marvl_envs.sim.base import SimAdapter
+from marvl_envs.sim.fetch_oracles import fetch_signals, make_fetch_oracle
+from marvl_envs.sim.mujoco_frames import MujocoFrames, check_display, physics_state
+from marvl_envs.specs import CameraSpec, SuiteSpec, TaskSpec
+
+os.environ.setdefault("MUJOCO_GL", "egl")  # headless; before gymnasium_robotics first imports mujoco
+
+import mujoco
+
+OBSERVATION_FORMS = ("flat", "dict")
+# what a frame is drawn from besides the integration state: after mj_step these describe the state before the last
+# substep, and recomputing them (mj_forward) would also re-solve the constraints, whose result becomes the next
+# step's warm start, so a restored episode would drift from the original (by 0.1 m within 20 Slide steps)
+_KINEMATICS = (
+    *("xpos", "xquat", "xmat", "xipos", "ximat", "geom_xpos", "geom_xmat", "site_xpos", "site_xmat"),
+    *("cam_xpos", "cam_xmat", "light_xpos", "light_xdir", "mocap_pos", "mocap_quat"),
+)
+
+
+def _make_backend(gym_id: str) -> Any:
+    """The unwrapped ``MujocoFetch*Env``, with no render mode: it never renders (no MujocoRenderer GL context)."""
+    import gymnasium as gym
+    import gymnasium_robotics
+
+    gym.register_envs(gymnasium_robotics)
+    return gym.make(gym_id).unwrapped
+
+
+class FetchAdapter(SimAdapter):
+    @classmethod
+    def build(
+        cls, task: TaskSpec, suite: SuiteSpec, camera: CameraSpec, image_size: tuple[int, int], options: SimOptions
+    ) -> FetchAdapter:
+        return cls(task, suite, camera, image_size, options.render_quality, options.observation)
+
+    def __init__(
+        self,
+        task: TaskSpec,
+        suite: SuiteSpec,
+        camera: CameraSpec,
+        image_size: tuple[int, int],
+        render_quality: str = "fast",
+        observation: str = "flat",
+    ) -> None:
+        super().__init__(task, suite, camera, image_size)
+        check_display()
+        by_gym_id = {gym_id: name for name, gym_id in FETCH_GYM_IDS.items()}
+        if task.backend_task not in by_gym_id:
+            raise unknown_choice("Fetch task", task.backend_task, by_gym_id, "check backend_task")
+        if observation not in OBSERVATION_FORMS:
+            raise unknown_choice("observation form", observation, OBSERVATION_FORMS)
+        import gymnasium as gym
+
+        self.fetch_task = by_gym_id[task.backend_task]
+        self.env: Any = _make_backend(task.backend_task)
+        self.max_episode_steps = int(gym.spec(task.backend_task).max_episode_steps or 50)
+        self.max_rollout_steps = 4 * self.max_episode_steps  # the unwrapped env has no time limit
+        self.observation = observation
+        backend_space: Any = self.env.observation_space
+        if observation == "flat":
+            dim = backend_space["observation"].shape[0] + backend_space["desired_goal"].shape[0]
+            self.observation_space = spaces.Box(-np.inf, np.inf, shape=(dim,), dtype=np.float32)
+        else:
+            self.observation_space = spaces.Dict(
+                {k: spaces.Box(-np.inf, np.inf, shape=s.shape, dtype=np.float32) for k, s in backend_space.items()}
+            )
+        self.action_space = spaces.Box(-1.0, 1.0, shape=self.env.action_space.shape, dtype=np.float32)
+        self.signal_names = FETCH_SIGNALS
+        self.render_quality = render_quality
+        self.frames = MujocoFrames(self.env.model, self.env.data, image_size, render_quality)
+        self._target_site = mujoco.mj_name2id(self.env.model, mujoco.mjtObj.mjOBJ_SITE, "target0")
+        self._obs: dict[str, np.ndarray] = {}
+        self._init_obs: dict[str, np.ndarray] = {}
+        self._info: dict[str, Any] = {}
+        self._steps = 0
+
+    # --- episode -------------------------------------------------------------------------------------------------
+    def _format(self, obs: dict[str, np.ndarray]) -> Any:
+        if self.observation == "flat":
+            return np.concatenate([obs["observation"], obs["desired_goal"]]).astype(np.float32)
+        return {k: np.asarray(v, dtype=np.float32) for k, v in obs.items()}
+
+    def _place_target(self) -> None:
+        """Put the goal marker (site ``target0``) on the goal, as the backend's ``_render_callback`` does, but
+        without its ``mj_forward``: that would change the next step's warm start (see ``_KINEMATICS``)."""
+        model, data = self.env.model, self.env.data
+        site = self._target_site
+        model.site_pos[site] = self.env.goal - data.xpos[model.site_bodyid[site]]  # its body (floor0) is unrotated
+        data.site_xpos[site] = self.env.goal
+
+    def reset(self, seed: int | None, fresh: bool = False) -> tuple[Any, dict[str, Any]]:
+        # every reset starts from mj_resetData, so ``fresh`` needs nothing more
+        obs, _ = self.env.reset(seed=None if seed is None else int(seed))
+        self._place_target()
+        self._obs, self._init_obs = obs, {k: np.array(v) for k, v in obs.items()}
+        self._info = {"is_success": bool(self.env._is_success(obs["achieved_goal"], obs["desired_goal"]))}
+        self._steps = 0
+        return self._format(obs), dict(self._info)
+
+    def step(self, action: np.ndarray) -> tuple[Any, dict[str, Any]]:
+        obs, _, _, _, info = self.env.step(np.asarray(action, dtype=np.float32))
+        self._obs = obs
+        self._info = {"is_success": bool(info.get("is_success", False)), "dense_reward": self._dense(obs)}
+        self._steps += 1
+        return self._format(obs), self._info
+
+    def _dense(self, obs: dict[str, np.ndarray]) -> float:
+        # the backend's own dense reward (FetchPushDense-v4 etc.): minus the goal distance
+        saved, self.env.reward_type = self.env.reward_type, "dense"
+        try:
+            return float(self.env.compute_reward(obs["achieved_goal"], obs["desired_goal"], {}))
+        finally:
+            self.env.reward_type = saved
+
+    def is_success(self, info: dict[str, Any]) -> bool:
+        return bool(info.get("is_success", False))
+
+    def dense_reward(self, info: dict[str, Any]) -> float:
+        return float(info.get("dense_reward", 0.0))
+
+    def make_oracle(self) -> Callable[[], np.ndarray]:
+        oracle = make_fetch_oracle(self.fetch_task)
+        return lambda: oracle(self._obs)
+
+    def signals(self) -> dict[str, float]:
+        return fetch_signals(self.fetch_task, self._obs, self._init_obs, self._steps)
+
+    # --- rendering -----------------------------------------------------------------------------------------------
+    def render(self, camera: CameraSpec | None = None) -> np.ndarray:
+        return self.frames.render(camera or self.camera)
+
+    # --- state ---------------------------------------------------------------------------------------------------
+    def get_state(self) -> dict[str, Any]:
+        return {
+            "physics": physics_state(self.env.model, self.env.data),
+            "kinematics": {k: np.array(getattr(self.env.data, k)) for k in _KINEMATICS},
+            "goal": np.array(self.env.goal),
+            "obs": {k: v.copy() for k, v in self._obs.items()},
+            "init_obs": {k: v.copy() for k, v in self._init_obs.items()},
+            "info": dict(self._info),
+            "steps": self._steps,
+        }
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        model, data = self.env.model, self.env.data
+        self.env.goal = np.array(state["goal"])
+        # not mujoco_frames.restore_physics: see _KINEMATICS
+        mujoco.mj_setState(model, data, state["physics"], mujoco.mjtState.mjSTATE_INTEGRATION)
+        for name, value in state["kinematics"].items():
+            getattr(data, name)[:] = value
+        self._place_target()
+        self._obs = {k: v.copy() for k, v in state["obs"].items()}
+        self._init_obs = {k: v.copy() for k, v in state["init_obs"].items()}
+        self._info, self._steps = dict(state["info"]), state["steps"]
+
+    def backend_version(self) -> str:
+        from importlib.metadata import version
+
+        return f"gymnasium-robotics {version('gymnasium-robotics')}, mujoco {mujoco.__version__}"
+
+    def close_renderer(self) -> None:
+        self.frames.close()
+
+    def close(self) -> None:
+        self.close_renderer()
+        self.env.close()
