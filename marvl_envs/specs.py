@@ -15,7 +15,7 @@ from marvl_envs.conditions import Condition
 
 CAMERA_KINDS = ("named", "pose", "orbit")
 GOAL_MODES = ("fixed", "episode")
-RENDER_QUALITIES = ("full", "no-msaa", "fast")
+RENDER_QUALITIES = ("full", "no-msaa", "fast", "decimated")
 GOAL_OBSERVATIONS = ("hidden", "visible")  # Meta-World: is obs[-3:] (the goal position) shown
 
 

@@ -333,6 +333,30 @@ def test_render_qualities(make_env):
     assert not np.array_equal(frames["no-msaa"], frames["full"])
 
 
+def test_decimated_quality_draws_fewer_faces_and_leaves_physics_alone(make_env):
+    from marvl_envs.sim.render_meshes import face_counts
+
+    fast = make_env(f"MARVL-{FAST_MW}-v0", render_quality="fast", render_mode="rgb_array")
+    dec = make_env(f"MARVL-{FAST_MW}-v0", render_quality="decimated", render_mode="rgb_array")
+    faces = face_counts(dec.unwrapped.sim.frames.xml_path)
+    assert faces["faces_after"] < 0.3 * faces["faces_before"]
+    obs_f, _ = fast.reset(seed=0)
+    obs_d, _ = dec.reset(seed=0)
+    fast.action_space.seed(0)
+    for _ in range(5):
+        action = fast.action_space.sample()
+        obs_f, *_ = fast.step(action)
+        obs_d, *_ = dec.step(action)
+    np.testing.assert_array_equal(obs_f, obs_d)  # physics runs on the original meshes
+    a, b = fast.render().astype(np.int16), dec.render().astype(np.int16)
+    assert 0.0 < np.abs(a - b).mean() < 4.0  # the same scene, with coarser arm meshes
+    # colours a backend changes at run time reach the render-only model
+    sim = dec.unwrapped.sim
+    biggest = int(np.argmax(sim.env.model.geom_size[:, 0] * (sim.env.model.geom_type == 7)))
+    sim.env.model.geom_rgba[biggest] = (0.0, 0.0, 1.0, 1.0)
+    assert np.abs(sim.render().astype(np.int16) - b).mean() > 0.5
+
+
 def test_render_mode_rgb_array_returns_the_frame(make_env):
     env = make_env("MARVL-drawer-open-corner-v0", render_mode="rgb_array")
     env.reset(seed=0)

@@ -17,7 +17,7 @@ from scipy.stats import spearmanr
 
 import marvl_envs  # noqa: F401
 
-QUALITIES = ("full", "no-msaa", "fast")
+QUALITIES = ("full", "no-msaa", "fast", "decimated")
 
 
 def rollout(task: str, quality: str, backbone: str, seed: int) -> tuple[np.ndarray, float]:

@@ -117,7 +117,7 @@ class KitchenAdapter(SimAdapter):
         self.action_space = spaces.Box(-1.0, 1.0, shape=self.env.action_space.shape, dtype=np.float32)
         self.signal_names = KITCHEN_SIGNALS
         self.render_quality = render_quality
-        self.frames = MujocoFrames(self.model, self.data, image_size, render_quality)
+        self.frames = MujocoFrames(self.model, self.data, image_size, render_quality, self.env.robot_env.fullpath)
         self._site_ids = {
             s: mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_SITE, PART_SITES[s][0]) for s in PART_SITES
         }

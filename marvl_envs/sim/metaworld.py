@@ -87,7 +87,7 @@ class MetaWorldAdapter(SimAdapter):
         self.action_space = spaces.Box(-1.0, 1.0, shape=self.env.action_space.shape, dtype=np.float32)
         self.signal_names = METAWORLD_SIGNALS
         self.render_quality = render_quality
-        self.frames = MujocoFrames(self.env.model, self.env.data, image_size, render_quality)
+        self.frames = MujocoFrames(self.env.model, self.env.data, image_size, render_quality, self.env.model_name)
         self._obs = np.zeros(dim)
         self._init_obs = np.zeros(dim)
         self._info: dict[str, Any] = {}

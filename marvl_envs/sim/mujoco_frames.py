@@ -34,6 +34,7 @@ RENDER_SETTINGS = {
     "full": (False, False, False),
     "no-msaa": (True, False, False),
     "fast": (True, True, True),
+    "decimated": (True, True, True),  # fast, drawn with render-only decimated meshes (sim/render_meshes.py)
 }
 
 _LIVE: weakref.WeakSet[MujocoFrames] = weakref.WeakSet()
@@ -136,28 +137,51 @@ def free_camera(camera: CameraSpec) -> mujoco.MjvCamera:
 
 
 class MujocoFrames:
-    """Upright frames of one MuJoCo model/data pair; the GL context is made at the first frame."""
+    """Upright frames of one MuJoCo model/data pair; the GL context is made at the first frame.
 
-    def __init__(self, model: Any, data: Any, image_size: tuple[int, int], render_quality: str = "fast") -> None:
+    ``xml_path``: the model's XML, which ``render_quality="decimated"`` compiles a render-only copy from."""
+
+    def __init__(
+        self,
+        model: Any,
+        data: Any,
+        image_size: tuple[int, int],
+        render_quality: str = "fast",
+        xml_path: str | None = None,
+    ) -> None:
         if render_quality not in RENDER_SETTINGS:
             raise MarvlError(f"render_quality={render_quality!r}: valid {list(RENDER_SETTINGS)}")
+        if render_quality == "decimated" and xml_path is None:
+            raise MarvlError("render_quality='decimated': this backend does not say which XML its model comes from")
         self.model, self.data = model, data
         self.image_size = image_size
         self.render_quality = render_quality
+        self.xml_path = xml_path
+        self._draw_model: Any = None  # the model frames are drawn from: the simulated one, or its decimated copy
         self._renderer: mujoco.Renderer | None = None
         _LIVE.add(self)
 
     def _make_renderer(self) -> mujoco.Renderer:
+        if self.render_quality == "decimated":
+            from marvl_envs.sim.render_meshes import render_model
+
+            assert self.xml_path is not None
+            self._draw_model = render_model(self.model, self.xml_path)
+        else:
+            self._draw_model = self.model
+        draw = self._draw_model
         msaa_off, _, _ = RENDER_SETTINGS[self.render_quality]
         if msaa_off:  # read when the GL context is made, so set before the renderer exists
             self.model.vis.quality.offsamples = 0
+            draw.vis.quality.offsamples = 0
         height, width = self.image_size
         # the offscreen buffer bounds the frame size; grow it (model option) rather than fail
-        self.model.vis.global_.offwidth = max(self.model.vis.global_.offwidth, width)
-        self.model.vis.global_.offheight = max(self.model.vis.global_.offheight, height)
+        for m in {id(self.model): self.model, id(draw): draw}.values():
+            m.vis.global_.offwidth = max(m.vis.global_.offwidth, width)
+            m.vis.global_.offheight = max(m.vis.global_.offheight, height)
         try:
             _match_gl_backend()
-            return _Renderer(self.model, height, width)
+            return _Renderer(draw, height, width)
         except Exception as exc:  # pragma: no cover - depends on the machine's GL stack
             backend = getattr(getattr(mujoco.gl_context, "GLContext", None), "__module__", None)
             raise RuntimeError(
@@ -173,7 +197,11 @@ class MujocoFrames:
             _preload_triton()
             self._renderer = self._make_renderer()
             _install_exit_hook()
-        model = self.model
+        model = self._draw_model
+        if model is not self.model:
+            from marvl_envs.sim.render_meshes import sync_visuals
+
+            sync_visuals(model, self.model)
         if camera.kind == "named":
             self._renderer.update_scene(self.data, camera=camera.model_camera)
         elif camera.kind == "pose":
