@@ -208,3 +208,21 @@ def test_goal_generation_reproduces_the_shipped_fetch_images(tmp_path):
     new, old = (json.loads((root / task / camera / MANIFEST).read_text()) for root in roots)
     assert new["seed"] == old["seed"] and new["start"]["sha256"] == old["start"]["sha256"]
     assert [(s["step"], s["sha256"]) for s in new["stages"]] == [(s["step"], s["sha256"]) for s in old["stages"]]
+
+
+def test_episodes_are_the_backends_whether_or_not_frames_are_drawn():
+    # the backend's own render() runs mj_forward, which changes the next step's warm start; ours must not
+    import gymnasium_robotics
+
+    gym.register_envs(gymnasium_robotics)
+    sim, backend = adapter("fetch-pick-and-place", "dict", size=(32, 32)), gym.make("FetchPickAndPlace-v4").unwrapped
+    try:
+        sim.reset(5)
+        backend.reset(seed=5)
+        for action in np.random.default_rng(0).uniform(-1, 1, (30, 4)).astype(np.float32):
+            sim.render()
+            ours, theirs = sim.step(action)[0], backend.step(action)[0]
+            assert np.array_equal(ours["observation"], theirs["observation"].astype(np.float32))
+    finally:
+        sim.close()
+        backend.close()

@@ -6,7 +6,13 @@ so ``render_quality`` applies. Facts about gymnasium-robotics 1.4.2 this adapter
 
 - The red goal sphere (site ``target0``) is moved to the goal only by the env's ``_render_callback``, which
   its own ``render()`` calls; we render ourselves, so the adapter places it after every reset and
-  ``set_state`` (else every frame shows it at its model position, under the table).
+  ``set_state`` (else every frame shows it at its model position, in the air beside the robot's base). That
+  callback also runs ``mj_forward``, which changes the next step's warm start: the backend's episodes differ
+  (by up to 8 mm within 50 random-action PickAndPlace steps, rendered every step) with and without its own
+  rendering. The adapter places the sphere without it, so its episodes are the unrendered backend's, whether
+  frames are drawn or not.
+- The faint green lines through the gripper are the backend's mocap-target markers; they are drawn as in the
+  backend's own frames.
 - ``reset(seed=)`` reseeds ``np_random`` and ``_reset_sim`` starts from ``mj_resetData``, so a seeded reset
   does not depend on earlier episodes (no rebuild needed, unlike Panda's PyBullet).
 - Its observations are float64; ours are float32: ``flat`` = ``[observation, desired_goal]``, ``dict`` =
