@@ -27,9 +27,11 @@ SEEDS = range(5)
 MIN_SUCCESS = {"fetch-reach": 0.8, "fetch-push": 0.6, "fetch-slide": 0.2, "fetch-pick-and-place": 0.8}
 
 
-def adapter(task: str, observation: str = "flat", size: tuple[int, int] = (224, 224)) -> FetchAdapter:
+def adapter(
+    task: str, observation: str = "flat", size: tuple[int, int] = (224, 224), quality: str = "fast"
+) -> FetchAdapter:
     reg = catalog.registry()
-    sim = make_adapter(reg.tasks[task], reg.camera(task, None), size, "fast", observation)
+    sim = make_adapter(reg.tasks[task], reg.camera(task, None), size, quality, observation)
     assert isinstance(sim, FetchAdapter)
     return sim
 
@@ -226,3 +228,18 @@ def test_episodes_are_the_backends_whether_or_not_frames_are_drawn():
     finally:
         sim.close()
         backend.close()
+
+
+def test_decimated_render_quality_draws_the_same_scene():
+    pytest.importorskip("fast_simplification")
+    fast, dec = adapter("fetch-push", size=(96, 96)), adapter("fetch-push", size=(96, 96), quality="decimated")
+    try:
+        fast.reset(0)
+        dec.reset(0)
+        a, b = fast.render().astype(np.int16), dec.render().astype(np.int16)
+        assert 0.0 < np.abs(a - b).mean() < 4.0  # the arm's meshes coarser, the goal sphere where it was
+        red = lambda f: (f[..., 0] > 150) & (f[..., 1] < 60) & (f[..., 2] < 60)  # noqa: E731
+        assert red(a).sum() >= 2 and abs(int(red(a).sum()) - int(red(b).sum())) <= 2
+    finally:
+        fast.close()
+        dec.close()

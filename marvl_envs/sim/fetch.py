@@ -102,7 +102,7 @@ class FetchAdapter(SimAdapter):
         self.action_space = spaces.Box(-1.0, 1.0, shape=self.env.action_space.shape, dtype=np.float32)
         self.signal_names = FETCH_SIGNALS
         self.render_quality = render_quality
-        self.frames = MujocoFrames(self.env.model, self.env.data, image_size, render_quality)
+        self.frames = MujocoFrames(self.env.model, self.env.data, image_size, render_quality, self.env.fullpath)
         self._target_site = mujoco.mj_name2id(self.env.model, mujoco.mjtObj.mjOBJ_SITE, "target0")
         self._obs: dict[str, np.ndarray] = {}
         self._init_obs: dict[str, np.ndarray] = {}
