@@ -149,9 +149,9 @@ def _push_phases(back: float = 0.065, z: float = 0.0, clear: float = 0.06) -> li
 
 
 def _pick_phases() -> list[_Phase]:
-    """Open above the block, descend, close, carry it (grasp offset kept) to the goal."""
+    """Open above the block, descend, close, lift it, carry it (grasp offset kept) to the goal."""
     above = lambda v, m: v.obj + 0.07 * _UP  # noqa: E731
-    at = lambda v, m: v.obj + 0.0 * _UP  # noqa: E731
+    at = lambda v, m: v.obj  # noqa: E731
     hold = lambda v, m: m.setdefault("hold", v.ee.copy())  # noqa: E731
 
     def carry(v: View, m: dict[str, Any]) -> np.ndarray:
