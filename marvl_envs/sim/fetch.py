@@ -54,8 +54,13 @@ _KINEMATICS = (
 
 def _make_backend(gym_id: str) -> Any:
     """The unwrapped ``MujocoFetch*Env``, with no render mode: it never renders (no MujocoRenderer GL context)."""
+    import contextlib
+    import io
+
     import gymnasium as gym
-    import gymnasium_robotics
+
+    with contextlib.redirect_stderr(io.StringIO()):  # its import prints a notice about Adroit envs, which we do not use
+        import gymnasium_robotics
 
     gym.register_envs(gymnasium_robotics)
     return gym.make(gym_id).unwrapped
