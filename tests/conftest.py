@@ -48,10 +48,11 @@ def ids_by_suite(default_camera_only: bool = False) -> dict[str, list[str]]:
 FULL_SWEEP = os.environ.get("MARVL_FULL_SWEEP", "") == "1"
 
 
-def sampled(items: list[str], every: int, keep: int = 8) -> list[str]:
+def sampled(items: list[str], every: int, keep: int = 6) -> list[str]:
     """A fixed sample of an expensive per-id sweep: every ``every``-th item, or all with MARVL_FULL_SWEEP=1.
 
-    A list of at most ``keep`` items (a small suite such as Panda's 6 tasks) is kept whole. The sample is the
+    A list of at most ``keep`` items (a small suite such as Panda's 6 tasks or Fetch's 4) is kept whole;
+    Franka Kitchen's 8 (one backend env, differing only in the subtasks to complete) are sampled. The sample is the
     same on every run (no rotation), so a failure reproduces; CI stays under its time budget with it.
     """
     if FULL_SWEEP or len(items) <= keep:
