@@ -150,3 +150,20 @@ def torch_first():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(old)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _registry_per_module():
+    """Undo the registry files a test module registered (user tasks, cameras, suites) when it ends.
+
+    The registry is process-global; without this, a camera one module adds to the Meta-World suite makes
+    every later module see a camera variant with no goal images (results would depend on test order). The
+    state at the module's start is kept, so what collection registered (the fake backend) stays."""
+    registry, ids = catalog._registry, dict(catalog._env_ids)
+    yield
+    with catalog._lock:
+        for env_id in [i for i in catalog._env_ids if i not in ids]:
+            gym.registry.pop(env_id, None)
+        catalog._env_ids.clear()
+        catalog._env_ids.update(ids)
+        catalog._registry = registry
