@@ -232,7 +232,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("list", help="list tasks (or every env id with --ids)")
     p.add_argument("--ids", action="store_true", help="print every registered env id")
-    p.add_argument("--suite", help="only tasks of this suite (metaworld, panda)")
+    p.add_argument("--suite", help="only tasks of this suite (metaworld, panda, fetch, kitchen, ...)")
     p.set_defaults(func=cmd_list)
 
     p = sub.add_parser("goals", help="roll out scripted oracles and write stage goal images")
