@@ -80,10 +80,12 @@ def test_flat_and_dict_observations(make_env):
     assert as_dict.observation_space.contains(obs_d)
 
 
-def test_get_and_set_state_restore_the_episode_exactly(make_env):
+@pytest.mark.parametrize("seed", [3, 4, 5])
+def test_get_and_set_state_restore_the_episode_exactly(make_env, seed):
     env = make_env(COMPLETE)
-    env.reset(seed=3)
+    env.reset(seed=seed)
     sim = env.unwrapped.sim
+    env.action_space.seed(seed)
     actions = [env.action_space.sample() for _ in range(12)]
     for a in actions[:4]:
         sim.step(a)

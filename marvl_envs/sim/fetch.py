@@ -35,7 +35,7 @@ from marvl_envs.errors import unknown_choice
 from marvl_envs.sim import FETCH_GYM_IDS, FETCH_SIGNALS, SimOptions
 from marvl_envs.sim.base import SimAdapter
 from marvl_envs.sim.fetch_oracles import fetch_signals, make_fetch_oracle
-from marvl_envs.sim.mujoco_frames import MujocoFrames, check_display, physics_state
+from marvl_envs.sim.mujoco_frames import MujocoFrames, check_display, exact_state, restore_exact_state
 from marvl_envs.specs import CameraSpec, SuiteSpec, TaskSpec
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # headless; before gymnasium_robotics first imports mujoco
@@ -43,13 +43,6 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # headless; before gymnasium_robotics
 import mujoco
 
 OBSERVATION_FORMS = ("flat", "dict")
-# what a frame is drawn from besides the integration state: after mj_step these describe the state before the last
-# substep, and recomputing them (mj_forward) would also re-solve the constraints, whose result becomes the next
-# step's warm start, so a restored episode would drift from the original (by 0.1 m within 20 Slide steps)
-_KINEMATICS = (
-    *("xpos", "xquat", "xmat", "xipos", "ximat", "geom_xpos", "geom_xmat", "site_xpos", "site_xmat"),
-    *("cam_xpos", "cam_xmat", "light_xpos", "light_xdir", "mocap_pos", "mocap_quat"),
-)
 
 
 def _make_backend(gym_id: str) -> Any:
@@ -122,7 +115,7 @@ class FetchAdapter(SimAdapter):
 
     def _place_target(self) -> None:
         """Put the goal marker (site ``target0``) on the goal, as the backend's ``_render_callback`` does, but
-        without its ``mj_forward``: that would change the next step's warm start (see ``_KINEMATICS``)."""
+        without its ``mj_forward``: that would change the next step's warm start (see ``mujoco_frames.KINEMATICS``)."""
         model, data = self.env.model, self.env.data
         site = self._target_site
         model.site_pos[site] = self.env.goal - data.xpos[model.site_bodyid[site]]  # its body (floor0) is unrotated
@@ -172,8 +165,7 @@ class FetchAdapter(SimAdapter):
     # --- state ---------------------------------------------------------------------------------------------------
     def get_state(self) -> dict[str, Any]:
         return {
-            "physics": physics_state(self.env.model, self.env.data),
-            "kinematics": {k: np.array(getattr(self.env.data, k)) for k in _KINEMATICS},
+            "physics": exact_state(self.env.model, self.env.data),  # not restore_physics: see mujoco_frames.KINEMATICS
             "goal": np.array(self.env.goal),
             "obs": {k: v.copy() for k, v in self._obs.items()},
             "init_obs": {k: v.copy() for k, v in self._init_obs.items()},
@@ -184,10 +176,7 @@ class FetchAdapter(SimAdapter):
     def set_state(self, state: dict[str, Any]) -> None:
         model, data = self.env.model, self.env.data
         self.env.goal = np.array(state["goal"])
-        # not mujoco_frames.restore_physics: see _KINEMATICS
-        mujoco.mj_setState(model, data, state["physics"], mujoco.mjtState.mjSTATE_INTEGRATION)
-        for name, value in state["kinematics"].items():
-            getattr(data, name)[:] = value
+        restore_exact_state(model, data, state["physics"])
         self._place_target()
         self._obs = {k: v.copy() for k, v in state["obs"].items()}
         self._init_obs = {k: v.copy() for k, v in state["init_obs"].items()}

@@ -34,7 +34,7 @@ from gymnasium import spaces
 from marvl_envs.errors import MarvlError, unknown_choice
 from marvl_envs.sim import KITCHEN_SIGNALS, KITCHEN_SUBTASKS, SimOptions, kitchen_signal_name
 from marvl_envs.sim.base import SimAdapter
-from marvl_envs.sim.mujoco_frames import MujocoFrames, check_display, physics_state, restore_physics
+from marvl_envs.sim.mujoco_frames import MujocoFrames, check_display, exact_state, restore_exact_state
 from marvl_envs.specs import CameraSpec, SuiteSpec, TaskSpec
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # headless; before gymnasium_robotics first imports mujoco
@@ -203,7 +203,7 @@ class KitchenAdapter(SimAdapter):
     def get_state(self) -> dict[str, Any]:
         robot = self.env.robot_env
         return {
-            "physics": physics_state(self.model, self.data),
+            "physics": exact_state(self.model, self.data),
             "last_robot_qpos": np.array(robot._last_robot_qpos),  # the next action's position reference
             "rng": robot.np_random.bit_generator.state,  # observation noise
             "tasks_to_complete": set(self.env.tasks_to_complete),
@@ -216,7 +216,7 @@ class KitchenAdapter(SimAdapter):
 
     def set_state(self, state: dict[str, Any]) -> None:
         robot = self.env.robot_env
-        restore_physics(self.model, self.data, state["physics"])
+        restore_exact_state(self.model, self.data, state["physics"])
         robot._last_robot_qpos = np.array(state["last_robot_qpos"])
         robot.np_random.bit_generator.state = state["rng"]
         self.env.tasks_to_complete = set(state["tasks_to_complete"])

@@ -234,5 +234,31 @@ def physics_state(model: Any, data: Any) -> np.ndarray:
 
 
 def restore_physics(model: Any, data: Any, state: np.ndarray) -> None:
+    """Put back a :func:`physics_state` and recompute the derived quantities (``mj_forward``).
+
+    ``mj_forward`` also re-solves the constraints and so overwrites the solver's warm start: the next steps then
+    differ from the original ones in the last bits (more on contact-rich scenes). :func:`exact_state` /
+    :func:`restore_exact_state` avoid that."""
     mujoco.mj_setState(model, data, state, mujoco.mjtState.mjSTATE_INTEGRATION)
     mujoco.mj_forward(model, data)
+
+
+# what a frame (and a backend's observation) is read from besides the integration state: after mj_step these
+# describe the state before the last substep; restoring them as saved, rather than recomputing them with
+# mj_forward, keeps the warm start, so a restored episode continues bit for bit (Fetch Slide drifted 0.1 m in
+# 20 steps with mj_forward; Franka Kitchen by 1e-13 within 8)
+KINEMATICS = (
+    *("xpos", "xquat", "xmat", "xipos", "ximat", "geom_xpos", "geom_xmat", "site_xpos", "site_xmat"),
+    *("cam_xpos", "cam_xmat", "light_xpos", "light_xdir", "mocap_pos", "mocap_quat"),
+)
+
+
+def exact_state(model: Any, data: Any) -> dict[str, Any]:
+    """The integration state and the kinematics a frame is drawn from; :func:`restore_exact_state` puts them back."""
+    return {"physics": physics_state(model, data), "kinematics": {k: np.array(getattr(data, k)) for k in KINEMATICS}}
+
+
+def restore_exact_state(model: Any, data: Any, state: dict[str, Any]) -> None:
+    mujoco.mj_setState(model, data, state["physics"], mujoco.mjtState.mjSTATE_INTEGRATION)
+    for name, value in state["kinematics"].items():
+        getattr(data, name)[:] = value
