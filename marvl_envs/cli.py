@@ -152,9 +152,15 @@ def cmd_eval_reward(args: argparse.Namespace) -> int:
 
 
 def cmd_train_backbone(args: argparse.Namespace) -> int:
+    from marvl_envs.sim import backend
+    from marvl_envs.training.mini.data import training_tasks
     from marvl_envs.training.mini.train import train_backbone
 
-    path = train_backbone(args.out, quick=args.quick, seed=args.seed, seconds_budget=args.seconds)
+    backends = None if args.backends == ["all"] else args.backends
+    for name in backends or ():
+        backend(name)  # an unknown name is refused with the known ones, not silently trained without
+    tasks = None if args.quick else training_tasks(backends)
+    path = train_backbone(args.out, quick=args.quick, seed=args.seed, seconds_budget=args.seconds, tasks=tasks)
     print(f"wrote {path}")
     return 0
 
@@ -305,6 +311,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quick", action="store_true", help="a small run (minutes) for tests")
     p.add_argument("--seconds", type=float, help="training time budget in seconds")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--backends", nargs="+", default=["metaworld", "panda"],
+        help="backends whose tasks to train on (default: metaworld panda, the shipped weights' 56 tasks; 'all' adds "
+        "Fetch and Franka Kitchen)",
+    )  # fmt: skip
     p.set_defaults(func=cmd_train_backbone)
 
     p = sub.add_parser("collect", help="render the multi-view data set for scene-view fine-tuning (images + manifest)")
