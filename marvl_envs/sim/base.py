@@ -89,6 +89,27 @@ class SimAdapter(ABC):
         pass
 
 
+OBSERVATION_FORMS = ("flat", "dict")  # the ``observation`` make option of goal-conditioned backends
+
+
+def goal_observation_space(backend_space: Any, form: str) -> spaces.Space:
+    """The agent's space for a goal-conditioned backend's Dict space (observation / achieved_goal / desired_goal):
+    ``flat`` = one float32 Box of ``[observation, desired_goal]``; ``dict`` = the same keys as float32 Boxes."""
+    if form == "flat":
+        dim = backend_space["observation"].shape[0] + backend_space["desired_goal"].shape[0]
+        return spaces.Box(-np.inf, np.inf, shape=(dim,), dtype=np.float32)
+    return spaces.Dict(
+        {k: spaces.Box(-np.inf, np.inf, shape=s.shape, dtype=np.float32) for k, s in backend_space.items()}
+    )
+
+
+def format_goal_observation(obs: dict[str, np.ndarray], form: str) -> Any:
+    """A goal-conditioned backend's observation in the agent's form (see :func:`goal_observation_space`)."""
+    if form == "flat":
+        return np.concatenate([obs["observation"], obs["desired_goal"]]).astype(np.float32)
+    return {k: np.asarray(v, dtype=np.float32) for k, v in obs.items()}
+
+
 def rotate_upright(frame: np.ndarray, degrees: int) -> np.ndarray:
     """Rotate (never mirror) a frame counter-clockwise by ``degrees`` so its up is up."""
     if degrees % 360 == 0:

@@ -33,17 +33,12 @@ def random_mujoco_pose(rng: np.random.Generator, suite: str, held_out: Sequence[
         # azimuth of the viewing direction: everything but a 60-degree cone looking back at the robot's base
         az = math.radians(rng.uniform(-60.0, 240.0))
         el = math.radians(rng.uniform(-80.0, -10.0))
-        forward = np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])
+        forward = _direction(az, el)
         if all(_angle_deg(forward, b) > exclude_deg for b in banned):
             break
     lookat = np.array([rng.uniform(-0.25, 0.25), rng.uniform(0.45, 0.85), rng.uniform(0.0, 0.2)])
     distance = rng.uniform(0.8, 1.8)
-    position = lookat - distance * forward
-    return CameraSpec(
-        suite=suite, name="random-pose", kind="pose",
-        position=(float(position[0]), float(position[1]), float(position[2])),
-        lookat=(float(lookat[0]), float(lookat[1]), float(lookat[2])), fovy=float(rng.uniform(40.0, 65.0)),
-    )  # fmt: skip
+    return _free_pose(suite, lookat, distance, forward, float(rng.uniform(40.0, 65.0)))
 
 
 def random_pose_near(
@@ -61,17 +56,27 @@ def random_pose_near(
     while True:
         az = az0 + math.radians(rng.uniform(-40.0, 40.0))
         el = float(np.clip(el0 + math.radians(rng.uniform(-20.0, 20.0)), math.radians(-80.0), math.radians(-5.0)))
-        forward = np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])
+        forward = _direction(az, el)
         if all(_angle_deg(forward, b) > exclude_deg for b in banned):
             break
     assert base.lookat is not None and base.position is not None
     lookat = np.asarray(base.lookat, float) + rng.uniform(-0.2, 0.2, 3)
     distance = float(np.linalg.norm(np.subtract(base.lookat, base.position))) * rng.uniform(0.7, 1.2)
+    return _free_pose(suite, lookat, distance, forward, float(rng.uniform(40.0, 60.0)))
+
+
+def _direction(az: float, el: float) -> np.ndarray:
+    """The unit viewing direction of azimuth ``az`` and elevation ``el`` (radians)."""
+    return np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])
+
+
+def _free_pose(suite: str, lookat: np.ndarray, distance: float, forward: np.ndarray, fovy: float) -> CameraSpec:
+    """A ``pose`` camera ``distance`` back from ``lookat`` along ``-forward``."""
     position = lookat - distance * forward
     return CameraSpec(
         suite=suite, name="random-pose", kind="pose",
         position=(float(position[0]), float(position[1]), float(position[2])),
-        lookat=(float(lookat[0]), float(lookat[1]), float(lookat[2])), fovy=float(rng.uniform(40.0, 60.0)),
+        lookat=(float(lookat[0]), float(lookat[1]), float(lookat[2])), fovy=fovy,
     )  # fmt: skip
 
 

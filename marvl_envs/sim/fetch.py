@@ -33,7 +33,7 @@ from gymnasium import spaces
 
 from marvl_envs.errors import unknown_choice
 from marvl_envs.sim import FETCH_GYM_IDS, FETCH_SIGNALS, SimOptions
-from marvl_envs.sim.base import SimAdapter
+from marvl_envs.sim.base import OBSERVATION_FORMS, SimAdapter, format_goal_observation, goal_observation_space
 from marvl_envs.sim.fetch_oracles import fetch_signals, make_fetch_oracle
 from marvl_envs.sim.mujoco_frames import MujocoFrames, check_display, exact_state, restore_exact_state
 from marvl_envs.specs import CameraSpec, SuiteSpec, TaskSpec
@@ -41,8 +41,6 @@ from marvl_envs.specs import CameraSpec, SuiteSpec, TaskSpec
 os.environ.setdefault("MUJOCO_GL", "egl")  # headless; before gymnasium_robotics first imports mujoco
 
 import mujoco
-
-OBSERVATION_FORMS = ("flat", "dict")
 
 
 def _make_backend(gym_id: str) -> Any:
@@ -89,14 +87,7 @@ class FetchAdapter(SimAdapter):
         self.max_episode_steps = int(gym.spec(task.backend_task).max_episode_steps or 50)
         self.max_rollout_steps = 4 * self.max_episode_steps  # the unwrapped env has no time limit
         self.observation = observation
-        backend_space: Any = self.env.observation_space
-        if observation == "flat":
-            dim = backend_space["observation"].shape[0] + backend_space["desired_goal"].shape[0]
-            self.observation_space = spaces.Box(-np.inf, np.inf, shape=(dim,), dtype=np.float32)
-        else:
-            self.observation_space = spaces.Dict(
-                {k: spaces.Box(-np.inf, np.inf, shape=s.shape, dtype=np.float32) for k, s in backend_space.items()}
-            )
+        self.observation_space = goal_observation_space(self.env.observation_space, observation)
         self.action_space = spaces.Box(-1.0, 1.0, shape=self.env.action_space.shape, dtype=np.float32)
         self.signal_names = FETCH_SIGNALS
         self.render_quality = render_quality
@@ -109,9 +100,7 @@ class FetchAdapter(SimAdapter):
 
     # --- episode -------------------------------------------------------------------------------------------------
     def _format(self, obs: dict[str, np.ndarray]) -> Any:
-        if self.observation == "flat":
-            return np.concatenate([obs["observation"], obs["desired_goal"]]).astype(np.float32)
-        return {k: np.asarray(v, dtype=np.float32) for k, v in obs.items()}
+        return format_goal_observation(obs, self.observation)
 
     def _place_target(self) -> None:
         """Put the goal marker (site ``target0``) on the goal, as the backend's ``_render_callback`` does, but

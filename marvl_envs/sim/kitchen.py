@@ -33,7 +33,7 @@ from gymnasium import spaces
 
 from marvl_envs.errors import MarvlError, unknown_choice
 from marvl_envs.sim import KITCHEN_SIGNALS, KITCHEN_SUBTASKS, SimOptions, kitchen_signal_name
-from marvl_envs.sim.base import SimAdapter
+from marvl_envs.sim.base import OBSERVATION_FORMS, SimAdapter
 from marvl_envs.sim.mujoco_frames import MujocoFrames, check_display, exact_state, restore_exact_state
 from marvl_envs.specs import CameraSpec, SuiteSpec, TaskSpec
 
@@ -50,7 +50,6 @@ from gymnasium_robotics.envs.franka_kitchen.kitchen_env import (
     KitchenEnv,
 )
 
-OBSERVATION_FORMS = ("flat", "dict")
 ARM_JOINTS = 7  # qpos[:7]: the arm; qpos[7:9]: the fingers; qpos[9:]: the kitchen's parts
 # the site each subtask's part is handled by (kitchen_env_model.xml), and where the gripper waits for it:
 # an offset from that site towards the robot (-y) or above it

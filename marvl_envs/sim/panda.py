@@ -33,7 +33,13 @@ from gymnasium import spaces
 
 from marvl_envs.errors import MarvlError, unknown_choice
 from marvl_envs.sim import PYBULLET_RENDERERS, SimOptions
-from marvl_envs.sim.base import SimAdapter, rotate_upright
+from marvl_envs.sim.base import (
+    OBSERVATION_FORMS,
+    SimAdapter,
+    format_goal_observation,
+    goal_observation_space,
+    rotate_upright,
+)
 from marvl_envs.sim.panda_oracles import (
     PANDA_GYM_IDS,
     PANDA_SIGNALS,
@@ -43,7 +49,6 @@ from marvl_envs.sim.panda_oracles import (
 )
 from marvl_envs.specs import CameraSpec, SuiteSpec, TaskSpec
 
-OBSERVATION_FORMS = ("flat", "dict")
 log = logging.getLogger(__name__)
 
 _make_lock = threading.Lock()  # the BulletClient swap below is process-global while an env is built
@@ -167,14 +172,7 @@ class PandaAdapter(SimAdapter):
         self.max_episode_steps = int(gym.spec(task.backend_task).max_episode_steps or 50)
         self.max_rollout_steps = 4 * self.max_episode_steps  # the unwrapped env has no time limit
         self.observation = observation
-        backend_space: Any = self.env.observation_space
-        if observation == "flat":
-            dim = backend_space["observation"].shape[0] + backend_space["desired_goal"].shape[0]
-            self.observation_space = spaces.Box(-np.inf, np.inf, shape=(dim,), dtype=np.float32)
-        else:
-            self.observation_space = spaces.Dict(
-                {k: spaces.Box(-np.inf, np.inf, shape=s.shape, dtype=np.float32) for k, s in backend_space.items()}
-            )
+        self.observation_space = goal_observation_space(self.env.observation_space, observation)
         self.action_space = spaces.Box(-1.0, 1.0, shape=self.env.action_space.shape, dtype=np.float32)
         self.signal_names = PANDA_SIGNALS[self.panda_task]
         self._obs: dict[str, np.ndarray] = {}
@@ -221,9 +219,7 @@ class PandaAdapter(SimAdapter):
             _egl_owner.clear()
 
     def _format(self, obs: dict[str, np.ndarray]) -> Any:
-        if self.observation == "flat":
-            return np.concatenate([obs["observation"], obs["desired_goal"]]).astype(np.float32)
-        return {k: np.asarray(v, dtype=np.float32) for k, v in obs.items()}
+        return format_goal_observation(obs, self.observation)
 
     def reset(self, seed: int | None, fresh: bool = False) -> tuple[Any, dict[str, Any]]:
         if fresh and self._dirty:
