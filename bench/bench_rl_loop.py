@@ -6,7 +6,12 @@ For every env id, each configuration runs in a fresh process (thread pools are f
 - ``sb3-224``:       SB3 SAC (torch), frames rendered at 224 px, every pool at its default size (the old loop);
 - ``sbx-auto``:      sbx SAC (JAX), the default frame size (``image_size="auto"``), default pools;
 - ``sbx-auto-1t``:   the same with every pool capped at one thread (``marvl_envs.threads.limit_threads(1)``),
-  i.e. what ``examples/rl_comparison.py`` runs, two such runs side by side on two cores.
+  i.e. what ``examples/rl_comparison.py`` runs, two such runs side by side on two cores;
+- ``sbx-decimated-1t``: the same with ``render_quality="decimated"`` (render-only simplified meshes; MuJoCo
+  suites only, so it is skipped for Panda ids).
+``--pairs`` (default: the two ``-1t`` configurations) also runs each of those as two processes at once
+(seeds 0 and 1), the way the RL grid uses the machine: the row's steps/s is the sum of the two, i.e. the
+training throughput of the whole CPU, against one ``sb3-224`` run that has every core to its thread pools.
 Each process times ``--steps`` learner steps after the warm-up (paper SAC settings, one update per
 step), then the parts alone on the same env: sim step, render, encode (batch 1), reward pipeline,
 one SAC update. Backbone ``mini``. Ratios matter; absolute numbers move with the machine's load.
@@ -29,11 +34,13 @@ CONFIGS = {
     "sb3-224": {"lib": "sb3", "image_size": 224, "threads": None},
     "sbx-auto": {"lib": "sbx", "image_size": None, "threads": None},
     "sbx-auto-1t": {"lib": "sbx", "image_size": None, "threads": 1},
+    "sbx-decimated-1t": {"lib": "sbx", "image_size": None, "threads": 1, "render_quality": "decimated"},
 }
+MUJOCO_ONLY = {"render_quality"}  # options PyBullet's renderer does not have
 WARMUP = 300  # random steps before updates start (the replay buffer needs a batch of 256)
 
 
-def one(env_id: str, config: str, steps: int) -> dict[str, Any]:
+def one(env_id: str, config: str, steps: int, seed: int = 0) -> dict[str, Any]:
     cfg = CONFIGS[config]
     if cfg["threads"]:
         from marvl_envs.threads import limit_threads
@@ -50,12 +57,14 @@ def one(env_id: str, config: str, steps: int) -> dict[str, Any]:
     options: dict[str, Any] = {"reward": "marvl", "backbone": "mini", "calibration_steps": 50}
     if cfg["image_size"]:
         options["image_size"] = (cfg["image_size"], cfg["image_size"])
-    venv = make_sb3_vec_env(env_id, n_envs=1, seed=0, **options)
+    if cfg.get("render_quality"):
+        options["render_quality"] = cfg["render_quality"]
+    venv = make_sb3_vec_env(env_id, n_envs=1, seed=seed, **options)
     act_dim = venv.action_space.shape[0]
     model = algorithm_class(cfg["lib"], "sac")(
         "MlpPolicy", venv, learning_rate=PAPER["learning_rate"], batch_size=PAPER["batch_size"], tau=PAPER["tau"],
         gamma=PAPER["gamma"], learning_starts=WARMUP, buffer_size=10_000, policy_kwargs={"net_arch": NET},
-        target_entropy=-act_dim / 2, seed=0, verbose=0,
+        target_entropy=-act_dim / 2, seed=seed, verbose=0,
     )  # fmt: skip
 
     class Clock(BaseCallback):
@@ -102,25 +111,48 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=300, help="timed learner steps per configuration")
     parser.add_argument("--envs", nargs="+", default=["MARVL-reach-v0", "MARVL-panda-push-v0"])
     parser.add_argument("--configs", nargs="+", default=list(CONFIGS), choices=list(CONFIGS))
-    parser.add_argument("--one", nargs=2, metavar=("ENV", "CONFIG"), help=argparse.SUPPRESS)
+    parser.add_argument(
+        "--pairs", nargs="*", default=["sbx-auto-1t", "sbx-decimated-1t"], choices=list(CONFIGS),
+        help="configurations also run as two processes at once (the whole CPU's throughput)",
+    )  # fmt: skip
+    parser.add_argument("--one", nargs=3, metavar=("ENV", "CONFIG", "SEED"), help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.one:
-        print("RESULT " + json.dumps(one(args.one[0], args.one[1], args.steps)), flush=True)
+        print("RESULT " + json.dumps(one(args.one[0], args.one[1], args.steps, int(args.one[2]))), flush=True)
         return
     load = os.getloadavg()[0]
     print(f"machine: {platform.machine()}, {os.cpu_count()} CPUs; load average at start {load:.1f}")
     results = []
+    runs = [(config, 1) for config in args.configs] + [(config, 2) for config in args.pairs]
     for env_id in args.envs:
-        for config in args.configs:
-            cmd = [sys.executable, __file__, "--one", env_id, config, "--steps", str(args.steps)]
-            out = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
-            line = [x for x in out.stdout.splitlines() if x.startswith("RESULT ")]
-            if out.returncode != 0 or not line:
-                raise SystemExit(f"{env_id} {config} failed:\n{out.stderr[-3000:]}")
-            results.append(json.loads(line[0][len("RESULT ") :]))
-            r = results[-1]
-            print(f"{env_id:22s} {config:12s} {r['steps_per_s']:6.1f} steps/s ({r['loop_ms']:.1f} ms/step)", flush=True)
-    print("\n| env | configuration | frame | steps/s | vs sb3-224 | sim | render | encode | reward | learner (ms) |")
+        for config, copies in runs:
+            label = config if copies == 1 else f"{config} x2"
+            if env_id.startswith("MARVL-panda-") and MUJOCO_ONLY & set(CONFIGS[config]):
+                print(f"{env_id:22s} {label:20s} skipped (a MuJoCo-only option)", flush=True)
+                continue
+            procs = [
+                subprocess.Popen(
+                    [sys.executable, __file__, "--one", env_id, config, str(seed), "--steps", str(args.steps)],
+                    stdout=subprocess.PIPE,
+                    stderr=subprocess.PIPE,
+                    text=True,
+                    cwd=ROOT,
+                )
+                for seed in range(copies)
+            ]
+            done = []
+            for proc in procs:
+                stdout, stderr = proc.communicate()
+                line = [x for x in stdout.splitlines() if x.startswith("RESULT ")]
+                if proc.returncode != 0 or not line:
+                    raise SystemExit(f"{env_id} {label} failed:\n{stderr[-3000:]}")
+                done.append(json.loads(line[0][len("RESULT ") :]))
+            r = {**done[0], "config": label, "steps_per_s": sum(d["steps_per_s"] for d in done)}
+            results.append(r)
+            print(f"{env_id:22s} {label:20s} {r['steps_per_s']:6.1f} steps/s ({r['loop_ms']:.1f} ms/step"
+                  + (", each of two)" if copies == 2 else ")"), flush=True)  # fmt: skip
+    print("\n(x2 rows: steps/s summed over two runs at once; the parts are the first run's)")
+    print("| env | configuration | frame | steps/s | vs sb3-224 | sim | render | encode | reward | learner (ms) |")
     print("|---|---|---|---|---|---|---|---|---|---|")
     for r in results:
         base = next(b for b in results if b["env"] == r["env"] and b["config"] == "sb3-224")

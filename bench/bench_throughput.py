@@ -98,8 +98,11 @@ def vector_vs_hand(backbone: str, steps: int, num_envs: int, device: str) -> Non
     for e in raw:
         e.close()
     # bf16 pays off only where the CPU has bf16 units (AMX / AVX512-BF16); measure both and report each
-    results = {}
-    for precision in ("fp32", "bf16"):
+    # and the opt-in render_quality="decimated" (render-only simplified meshes) in the precision that won
+    results: dict[tuple[str, str], float] = {}
+    for precision, quality in (("fp32", "fast"), ("bf16", "fast"), (None, "decimated")):
+        if precision is None:
+            precision = min((k for k in results if k[1] == "fast"), key=results.__getitem__)[0]
         envs = gym.make_vec(
             f"MARVL-{TASK}-v0",
             num_envs=num_envs,
@@ -107,17 +110,20 @@ def vector_vs_hand(backbone: str, steps: int, num_envs: int, device: str) -> Non
             precision=precision,
             device=device,
             calibration_steps=10,
+            render_quality=quality,
         )
         envs.reset(seed=0)
         actions = np.zeros((num_envs, 4), dtype=np.float32)
-        results[precision] = timed(lambda e=envs, a=actions: e.step(a), max(3, steps // 4))
+        results[precision, quality] = timed(lambda e=envs, a=actions: e.step(a), max(3, steps // 4))
         envs.close()
-    best = min(results, key=results.__getitem__)
-    ours = ", ".join(f"{p} {num_envs / t:.2f}" for p, t in results.items())
+    best = min((k for k in results if k[1] == "fast"), key=results.__getitem__)
+    decimated = next(k for k in results if k[1] == "decimated")
+    ours = ", ".join(f"{p} {q} {num_envs / t:.2f}" for (p, q), t in results.items())
     print(
-        f"2. {num_envs} envs on {device}: batched vector env (render fast) {ours} env-steps/s; by hand (default "
+        f"2. {num_envs} envs on {device}: batched vector env {ours} env-steps/s; by hand (default "
         f"render, fp32 per env) {num_envs / hand:.2f} env-steps/s; "
-        f"ratio {hand / results[best]:.2f}x with {best} (goal >= 4x)"
+        f"ratio {hand / results[best]:.2f}x with {best[0]} fast, {hand / results[decimated]:.2f}x with "
+        f"{decimated[0]} decimated (goal >= 4x)"
     )
 
 
@@ -139,7 +145,7 @@ def render_costs(steps: int) -> None:
     import marvl_envs  # noqa: F401
 
     costs, frames = {}, {}
-    for quality in ("full", "no-msaa", "fast"):
+    for quality in ("full", "no-msaa", "fast", "decimated"):
         env = gym.make(f"MARVL-{TASK}-v0", reward="sparse", render_quality=quality).unwrapped
         env.reset(seed=0)
         costs[quality] = timed(env.sim.render, steps) * 1000

@@ -152,15 +152,25 @@ def cmd_eval_reward(args: argparse.Namespace) -> int:
 
 
 def cmd_train_backbone(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
     from marvl_envs.sim import backend
     from marvl_envs.training.mini.data import training_tasks
-    from marvl_envs.training.mini.train import train_backbone
+    from marvl_envs.training.mini.train import TrainConfig, train_backbone
 
     backends = None if args.backends == ["all"] else args.backends
     for name in backends or ():
         backend(name)  # an unknown name is refused with the known ones, not silently trained without
     tasks = None if args.quick else training_tasks(backends)
-    path = train_backbone(args.out, quick=args.quick, seed=args.seed, seconds_budget=args.seconds, tasks=tasks)
+    cfg = TrainConfig()
+    if args.steps is not None:
+        cfg = replace(cfg, steps=args.steps, warmup_steps=min(cfg.warmup_steps, args.steps // 10))
+    if args.lr is not None:
+        cfg = replace(cfg, lr=args.lr)
+    path = train_backbone(
+        args.out, quick=args.quick, seed=args.seed, seconds_budget=args.seconds, tasks=tasks, train_config=cfg,
+        init=args.init,
+    )  # fmt: skip
     print(f"wrote {path}")
     return 0
 
@@ -316,6 +326,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="backends whose tasks to train on (default: metaworld panda, the shipped weights' 56 tasks; 'all' adds "
         "Fetch and Franka Kitchen)",
     )  # fmt: skip
+    p.add_argument("--init", help="weights folder to continue training from ('mini': the shipped weights)")
+    p.add_argument("--steps", type=int, help="optimiser steps (default 4000; fewer when continuing with --init)")
+    p.add_argument("--lr", type=float, help="peak learning rate (default 2e-3; lower when continuing with --init)")
     p.set_defaults(func=cmd_train_backbone)
 
     p = sub.add_parser("collect", help="render the multi-view data set for scene-view fine-tuning (images + manifest)")

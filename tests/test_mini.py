@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from marvl_envs.encoders import BackboneError, BackboneUnavailable, clear_encoder_cache, get_encoder
+from marvl_envs.encoders.mini import shipped_weights_dir
 
 REPO = Path(__file__).resolve().parents[1]
 WEIGHTS = REPO / "marvl_envs" / "weights" / "mini"
@@ -219,3 +220,30 @@ def test_quick_training_end_to_end(tmp_path):
     emb = enc.encode_images(np.zeros((2, 224, 224, 3), np.uint8))
     assert emb.shape == (2, 384)
     np.testing.assert_allclose(np.linalg.norm(emb, axis=1), 1.0, atol=1e-5)
+
+
+def test_training_can_continue_from_shipped_weights():
+    # `marvl train-backbone --init mini`: the tower starts from the shipped weights, not a random init
+    import torch
+
+    from marvl_envs.training.mini.train import TrainConfig, _init_weights, fit
+
+    state, note = _init_weights("mini")
+    assert note["weights_sha256"] == json.loads((shipped_weights_dir() / "config.json").read_text())["weights_sha256"]
+    rng = np.random.default_rng(0)
+    frames = rng.integers(0, 256, (16, 64, 64, 3), dtype=np.uint8)
+    targets = rng.normal(size=(16, 384)).astype(np.float32)
+    targets /= np.linalg.norm(targets, axis=1, keepdims=True)
+    cfg = TrainConfig(steps=1, batch_size=8, warmup_steps=1, lr=1e-9, min_lr=1e-9, bf16=False)
+    resumed, _ = fit(frames, targets, note["architecture"], cfg, seed=0, init_state=state)
+    fresh, _ = fit(frames, targets, note["architecture"], cfg, seed=0)
+    name = next(k for k, v in state.items() if v.ndim == 4)  # the first conv kernel
+    assert torch.allclose(resumed.state_dict()[name], state[name], atol=1e-6)
+    assert not torch.allclose(fresh.state_dict()[name], state[name], atol=1e-3)
+
+
+def test_continuing_from_a_missing_folder_names_it(tmp_path):
+    from marvl_envs.training.mini.train import _init_weights
+
+    with pytest.raises(BackboneUnavailable, match="does not exist"):
+        _init_weights(tmp_path / "nope")

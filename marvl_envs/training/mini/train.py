@@ -169,10 +169,12 @@ def _lr_at(step: int, cfg: TrainConfig) -> float:
 def fit(
     frames: np.ndarray, targets: np.ndarray, arch: dict[str, Any], cfg: TrainConfig, seed: int,
     seconds_budget: float | None = None, progress: np.ndarray | None = None,
+    init_state: dict[str, torch.Tensor] | None = None,
 ) -> tuple[MiniImageTower, dict[str, Any]]:  # fmt: skip
     """Train a tower on uint8 (N, S, S, 3) frames and unit (N, D) targets; returns (tower, log).
 
     ``progress`` (N,): within-stage progress of each frame (0 for random-action frames), for ``end_weight``.
+    ``init_state``: start from these weights (a tower of the same ``arch``) instead of a random init.
     """
     from tqdm.auto import tqdm
 
@@ -180,6 +182,8 @@ def fit(
     gen = torch.Generator().manual_seed(seed)
     rng = np.random.default_rng(seed)
     tower = MiniImageTower(arch)
+    if init_state is not None:
+        tower.load_state_dict(init_state, strict=True)
     bf16 = native_bf16() if cfg.bf16 is None else cfg.bf16
     if bf16:
         tower = tower.to(memory_format=torch.channels_last)
@@ -287,6 +291,21 @@ def _versions() -> dict[str, str]:
     return out
 
 
+def _init_weights(init: str | os.PathLike[str]) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+    """State dict and provenance (folder, sha256, architecture) of the weights a run continues from."""
+    from safetensors.torch import load_file
+
+    from marvl_envs.encoders.mini import read_weights_dir, shipped_weights_dir
+
+    folder = shipped_weights_dir() if str(init) == "mini" else Path(init).expanduser().resolve()
+    config, weights = read_weights_dir(folder)  # checks the files and their sha256
+    return load_file(str(weights)), {
+        "from": "mini (shipped)" if str(init) == "mini" else str(folder),
+        "weights_sha256": config.get("weights_sha256"),
+        "architecture": config["architecture"],
+    }
+
+
 def train_backbone(
     out_dir: str | os.PathLike[str],
     *,
@@ -297,12 +316,17 @@ def train_backbone(
     cache_dir: str | os.PathLike[str] | None = None,
     workers: int | None = None,
     train_config: TrainConfig | None = None,
+    init: str | os.PathLike[str] | None = None,
 ) -> Path:
     """Collect rollout frames (cached), train the image tower, write ``model.safetensors`` + ``config.json``.
 
     ``quick``: 3 tasks, 3 seeds, 300 steps (about a minute; for tests). ``seconds_budget`` caps the
     training loop (the weights then depend on machine speed; the config records ``stopped_early``).
     Same seed + software + thread count -> same weights. Returns ``out_dir``.
+    ``init``: a weights folder (``"mini"``: the shipped one) to continue training from, e.g. to teach
+    the shipped tower new tasks without starting over; its architecture and input normalisation are
+    kept (the new data's channel statistics are not applied), and ``train_config`` should then use fewer
+    steps and a lower ``lr`` than a fresh run.
 
     Example (CLI): ``marvl train-backbone marvl_envs/weights/mini``
     """
@@ -329,11 +353,21 @@ def train_backbone(
     targets = progress_targets(
         text_emb, path, data["task"].astype(np.int64), data["stage"].astype(np.int64), data["progress"], data["source"]
     )
-    mean, std = channel_stats(data["frames"], seed=seed)
-    arch = {**DEFAULT_ARCH, "input_size": collect_cfg.image_size, "mean": mean, "std": std}
+    init_state, init_note = _init_weights(init) if init is not None else (None, None)
+    if init_note is not None:
+        arch = init_note.pop("architecture")
+        if int(arch["input_size"]) != collect_cfg.image_size:
+            raise ValueError(
+                f"init weights {init_note['from']} take {arch['input_size']} px frames but the training data is "
+                f"{collect_cfg.image_size} px; continue from weights of the same input size"
+            )
+        mean, std = arch["mean"], arch["std"]
+    else:
+        mean, std = channel_stats(data["frames"], seed=seed)
+        arch = {**DEFAULT_ARCH, "input_size": collect_cfg.image_size, "mean": mean, "std": std}
     with _torch_settings(cfg.threads):
         progress = np.where(data["source"] == data_mod.SOURCE_RANDOM, 0.0, data["progress"])
-        tower, fit_log = fit(data["frames"], targets, arch, cfg, seed, seconds_budget, progress)
+        tower, fit_log = fit(data["frames"], targets, arch, cfg, seed, seconds_budget, progress, init_state)
 
     counts = {
         "frames": len(data["frames"]),
@@ -371,6 +405,7 @@ def train_backbone(
             "random-action frames -> e(baseline)",
             "loss": "cosine regression + nce_weight * soft-label InfoNCE over the batch's targets",
             "optimizer": "AdamW, linear warmup + cosine decay, grad-norm clip 1.0",
+            "init": init_note,  # None: trained from a random init
             "collect_seconds": round(collect_seconds, 1),
             **fit_log,
             "total_seconds": round(time.perf_counter() - t_start, 1),
@@ -409,14 +444,18 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--workers", type=int, default=None)
     p.add_argument("--tasks", nargs="*", default=None)
     p.add_argument("--end-weight", type=float, default=None)
+    p.add_argument("--lr", type=float, default=None)
+    p.add_argument("--init", default=None, help="weights folder to continue from ('mini': the shipped weights)")
     a = p.parse_args(argv)
     cfg = TrainConfig()
     if a.steps is not None:
         cfg = replace(cfg, steps=a.steps)
+    if a.lr is not None:
+        cfg = replace(cfg, lr=a.lr)
     if a.end_weight is not None:
         cfg = replace(cfg, end_weight=a.end_weight)
     out = train_backbone(a.out_dir, seconds_budget=a.seconds, quick=a.quick, seed=a.seed, tasks=a.tasks,
-                         workers=a.workers, train_config=cfg)  # fmt: skip
+                         workers=a.workers, train_config=cfg, init=a.init)  # fmt: skip
     print(f"wrote {out}")
 
 
