@@ -14,6 +14,7 @@ Where CUDA is present it reports the GPU too. Ratios matter; absolute numbers mo
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import os
 import platform
 import subprocess
@@ -98,11 +99,13 @@ def vector_vs_hand(backbone: str, steps: int, num_envs: int, device: str) -> Non
     for e in raw:
         e.close()
     # bf16 pays off only where the CPU has bf16 units (AMX / AVX512-BF16); measure both and report each
-    # and the opt-in render_quality="decimated" (render-only simplified meshes) in the precision that won
-    results: dict[tuple[str, str], float] = {}
-    for precision, quality in (("fp32", "fast"), ("bf16", "fast"), (None, "decimated")):
-        if precision is None:
-            precision = min((k for k in results if k[1] == "fast"), key=results.__getitem__)[0]
+    # then the opt-in levers on top, each in fp32 (bf16 pays only with bf16 units): render_quality="decimated"
+    # (render-only simplified meshes) and runtime="openvino" (where installed) for the image tower
+    variants = [("fp32", "fast", "torch"), ("bf16", "fast", "torch"), ("fp32", "decimated", "torch")]
+    if importlib.util.find_spec("openvino") is not None:
+        variants += [("fp32", "fast", "openvino"), ("fp32", "decimated", "openvino")]
+    results: dict[tuple[str, str, str], float] = {}
+    for precision, quality, runtime in variants:
         envs = gym.make_vec(
             f"MARVL-{TASK}-v0",
             num_envs=num_envs,
@@ -111,19 +114,18 @@ def vector_vs_hand(backbone: str, steps: int, num_envs: int, device: str) -> Non
             device=device,
             calibration_steps=10,
             render_quality=quality,
+            runtime=runtime,
         )
         envs.reset(seed=0)
         actions = np.zeros((num_envs, 4), dtype=np.float32)
-        results[precision, quality] = timed(lambda e=envs, a=actions: e.step(a), max(3, steps // 4))
+        envs.step(actions)  # first call: OpenVINO compiles the model here
+        results[precision, quality, runtime] = timed(lambda e=envs, a=actions: e.step(a), max(3, steps // 4))
         envs.close()
-    best = min((k for k in results if k[1] == "fast"), key=results.__getitem__)
-    decimated = next(k for k in results if k[1] == "decimated")
-    ours = ", ".join(f"{p} {q} {num_envs / t:.2f}" for (p, q), t in results.items())
+    ours = ", ".join(f"{' '.join(k)} {num_envs / t:.2f} ({hand / t:.2f}x)" for k, t in results.items())
     print(
-        f"2. {num_envs} envs on {device}: batched vector env {ours} env-steps/s; by hand (default "
-        f"render, fp32 per env) {num_envs / hand:.2f} env-steps/s; "
-        f"ratio {hand / results[best]:.2f}x with {best[0]} fast, {hand / results[decimated]:.2f}x with "
-        f"{decimated[0]} decimated (goal >= 4x)"
+        f"2. {num_envs} envs on {device}: by hand (default render, fp32 per env) {num_envs / hand:.2f} env-steps/s; "
+        f"batched vector env (precision, render quality, runtime: env-steps/s, ratio to by hand) {ours} "
+        "(goal >= 4x)"
     )
 
 
