@@ -14,6 +14,7 @@ from pathlib import Path
 
 from marvl_envs import catalog
 from marvl_envs.errors import MarvlError, unknown_choice
+from marvl_envs.specs import RENDER_QUALITIES
 
 
 def _resolve_targets(target: str) -> list[tuple[str, str | None]]:
@@ -144,7 +145,7 @@ def cmd_eval_reward(args: argparse.Namespace) -> int:
     tasks = list(PAPER_TASKS) if args.tasks == ["paper"] else args.tasks
     result = evaluate_reward(
         args.backbone, tasks, args.cameras, args.seeds, args.out, calibration_steps=args.calibration_steps,
-        held_out_cameras=args.held_out_cameras, image_size=args.image_size,
+        held_out_cameras=args.held_out_cameras, image_size=args.image_size, render_quality=args.render_quality,
     )  # fmt: skip
     print(summary_table(result))
     print(f"wrote {args.out / 'eval.json'} and figures under {args.out}")
@@ -313,6 +314,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seeds", nargs="+", type=int, default=[100, 101, 102], help="oracle seeds (held out)")
     p.add_argument("--calibration-steps", type=int, default=500)
     p.add_argument("--image-size", type=int, help="render square frames of this side (default: the suite's, 224)")
+    p.add_argument(
+        "--render-quality", choices=RENDER_QUALITIES, help="the envs' render_quality (default: fast; MuJoCo suites)"
+    )
     p.add_argument("--out", type=Path, default=Path("marvl-eval"))
     p.set_defaults(func=cmd_eval_reward)
 

@@ -187,3 +187,10 @@ def test_bad_arguments_fail_fast(tmp_path: Path) -> None:
         evaluate_reward("tiny-random", ["reach"], None, [1_000_000], tmp_path)
     with pytest.raises(MarvlError, match="sparse"):
         evaluate_reward("tiny-random", ["reach"], None, [100], tmp_path, modes=["sparse"])
+
+
+def test_render_quality_reaches_the_envs(tmp_path: Path) -> None:
+    # `marvl eval-reward --render-quality decimated` scores the frames of that render, so a bad value must
+    # reach the env and be refused there by name (not silently scored on the default render)
+    with pytest.raises(MarvlError, match="render_quality"):
+        evaluate_reward("tiny-random", ["reach"], None, [100], tmp_path, render_quality="nope", progress=False)

@@ -77,6 +77,7 @@ def evaluate_reward(
     calibration_episode_steps: int | None = None,
     device: str | None = None,
     image_size: int | None = None,
+    render_quality: str | None = None,
     figures: bool = True,
     progress: bool = True,
 ) -> dict[str, Any]:
@@ -91,6 +92,7 @@ def evaluate_reward(
             length, as online calibration; shorter gives theta from more layouts).
         image_size: render square frames of this side (default: the suite's, 224); the encoder resizes them
             to its input, so this measures rendering at the input size vs rendering large and downsampling.
+        render_quality: the envs' ``render_quality`` (default: the env default, ``fast``); MuJoCo suites only.
         figures: write the PNGs (eval.json is always written).
 
     Returns the dict written to ``out_dir/eval.json``.
@@ -146,6 +148,7 @@ def evaluate_reward(
                     bar.update,
                     calibration_episode_steps,
                     image_size,
+                    render_quality,
                 )
             outer.update()
     all_cameras = list(dict.fromkeys(c for cams in task_cameras.values() for c in cams))
@@ -165,6 +168,7 @@ def evaluate_reward(
         "calibration_episode_steps": calibration_episode_steps,
         "random_steps": random_steps,
         "image_size": image_size,
+        "render_quality": render_quality,
         "switch_every": switch_every,
         "definitions": _definitions(),
         "versions": versions(),

@@ -76,12 +76,16 @@ def evaluate_task(
     on_step: Callable[[], None],
     calibration_episode_steps: int | None = None,
     image_size: int | None = None,
+    render_quality: str | None = None,
 ) -> dict[str, Any]:
     """Every metric of one task over ``cameras`` x ``seeds``; also the first seed's curves (``traces``)."""
     from marvl_envs.env import MarvlEnv
 
     reg = catalog.registry()
-    env = MarvlEnv(task, reward="sparse", image_size=None if image_size is None else (image_size, image_size))
+    options: dict[str, Any] = {} if render_quality is None else {"render_quality": render_quality}
+    env = MarvlEnv(
+        task, reward="sparse", image_size=None if image_size is None else (image_size, image_size), **options
+    )
     try:
         specs = {c: reg.camera(task, c) for c in cameras}
         every_cam = {c: reg.camera(task, c) for c in dict.fromkeys([*cameras, *switch_cameras])}
