@@ -247,3 +247,21 @@ def test_continuing_from_a_missing_folder_names_it(tmp_path):
 
     with pytest.raises(BackboneUnavailable, match="does not exist"):
         _init_weights(tmp_path / "nope")
+
+
+def test_retrained_weights_keep_minis_reward_settings(tmp_path):
+    # `backbone="mini:<dir>"` (weights from `marvl train-backbone`) is still a mini: registry/reward.toml's
+    # [reward.by_backbone.mini] applies, not the paper's CLIP-tuned stage_threshold of 0.997
+    import shutil
+
+    import gymnasium as gym
+
+    pytest.importorskip("metaworld")
+    import marvl_envs  # noqa: F401
+
+    shutil.copytree(shipped_weights_dir(), tmp_path / "retrained")
+    env = gym.make("MARVL-reach-v0", backbone=f"mini:{tmp_path / 'retrained'}")
+    try:
+        assert env.unwrapped.params.stage_threshold == 0.97
+    finally:
+        env.close()

@@ -177,6 +177,14 @@ class MiniEncoder(TorchEncoder):
         if text_dim != embed_dim:
             raise BackboneError(f"backbone 'mini': image tower is {embed_dim}-d but the text model is {text_dim}-d")
 
+    @property
+    def reward_key(self) -> str:
+        """The spec whose registry ``by_backbone`` reward settings apply: ``mini`` for any weights folder, since
+        a retrained tower is trained into the same text space with the same targets (its stage-end goal
+        cosines sit where the shipped weights' do); without this ``mini:<dir>`` fell back to the paper's
+        CLIP-tuned ``stage_threshold`` (0.997), which a ``mini`` tower rarely reaches."""
+        return "mini"
+
     def _encode_image_batch(self, images: np.ndarray) -> np.ndarray:
         return self._features(self.tower, self._resize(images, self._side))
 
