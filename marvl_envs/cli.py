@@ -157,13 +157,18 @@ def cmd_train_backbone(args: argparse.Namespace) -> int:
 
     from marvl_envs.sim import backend
     from marvl_envs.training.mini.data import training_tasks
-    from marvl_envs.training.mini.train import TrainConfig, train_backbone
+    from marvl_envs.training.mini.train import TrainConfig, parse_backend_weights, train_backbone
 
     backends = None if args.backends == ["all"] else args.backends
     for name in backends or ():
         backend(name)  # an unknown name is refused with the known ones, not silently trained without
     tasks = None if args.quick else training_tasks(backends)
-    cfg = TrainConfig()
+    try:
+        cfg = TrainConfig(backend_weights=parse_backend_weights(args.backend_weight))
+    except ValueError as exc:
+        raise MarvlError(str(exc)) from None
+    for name, _ in cfg.backend_weights:
+        backend(name)  # an unknown name is refused with the known ones
     if args.steps is not None:
         cfg = replace(cfg, steps=args.steps, warmup_steps=min(cfg.warmup_steps, args.steps // 10))
     if args.lr is not None:
@@ -333,6 +338,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--init", help="weights folder to continue training from ('mini': the shipped weights)")
     p.add_argument("--steps", type=int, help="optimiser steps (default 4000; fewer when continuing with --init)")
     p.add_argument("--lr", type=float, help="peak learning rate (default 2e-3; lower when continuing with --init)")
+    p.add_argument(
+        "--backend-weight", action="append", metavar="BACKEND=WEIGHT",
+        help="draw that backend's frames WEIGHT times as often as the others' (repeatable; e.g. panda=3)",
+    )  # fmt: skip
     p.set_defaults(func=cmd_train_backbone)
 
     p = sub.add_parser("collect", help="render the multi-view data set for scene-view fine-tuning (images + manifest)")

@@ -265,3 +265,21 @@ def test_retrained_weights_keep_minis_reward_settings(tmp_path):
         assert env.unwrapped.params.stage_threshold == 0.97
     finally:
         env.close()
+
+
+def test_backend_weights_draw_a_backends_frames_more_often():
+    from marvl_envs.training.mini.train import _backend_draw_weights, parse_backend_weights
+
+    tasks = ["reach", "panda-reach"]
+    frame_task = np.array([0, 0, 0, 1])
+    weights = _backend_draw_weights(tasks, frame_task, dict(parse_backend_weights(["panda=3"])))
+    np.testing.assert_array_equal(weights, [1.0, 1.0, 1.0, 3.0])
+    assert _backend_draw_weights(tasks, frame_task, {}) is None  # no weights: uniform epochs
+    with pytest.raises(ValueError, match="BACKEND=WEIGHT"):
+        parse_backend_weights(["panda"])
+    with pytest.raises(ValueError, match="not a backend"):
+        _backend_draw_weights(tasks, frame_task, {"pandas": 2.0})
+    with pytest.raises(ValueError, match="none of the training tasks"):
+        _backend_draw_weights(["reach"], frame_task[:3], {"panda": 2.0})
+    with pytest.raises(ValueError, match="must be > 0"):
+        _backend_draw_weights(tasks, frame_task, {"panda": 0.0})

@@ -65,6 +65,10 @@ class TrainConfig:
     # only where the CPU has the units (see native_bf16). Weights stay fp32 either way.
     bf16: bool | None = None
     log_every: int = 100
+    # (backend, weight) pairs: a batch draws each frame with probability proportional to its backend's weight
+    # (1 for backends not named); () keeps epochs of uniform permutations. Panda-Gym's short episodes are
+    # ~3% of the frames, so adding suites dilutes them further; e.g. (("panda", 3.0),) gives them back weight.
+    backend_weights: tuple[tuple[str, float], ...] = ()
 
 
 _atomic_write_bytes = atomic_write  # temp file + fsync + os.replace
@@ -169,12 +173,14 @@ def _lr_at(step: int, cfg: TrainConfig) -> float:
 def fit(
     frames: np.ndarray, targets: np.ndarray, arch: dict[str, Any], cfg: TrainConfig, seed: int,
     seconds_budget: float | None = None, progress: np.ndarray | None = None,
-    init_state: dict[str, torch.Tensor] | None = None,
+    init_state: dict[str, torch.Tensor] | None = None, draw_weight: np.ndarray | None = None,
 ) -> tuple[MiniImageTower, dict[str, Any]]:  # fmt: skip
     """Train a tower on uint8 (N, S, S, 3) frames and unit (N, D) targets; returns (tower, log).
 
     ``progress`` (N,): within-stage progress of each frame (0 for random-action frames), for ``end_weight``.
     ``init_state``: start from these weights (a tower of the same ``arch``) instead of a random init.
+    ``draw_weight`` (N,): draw each batch with these per-frame probabilities (normalised; without
+    replacement within a batch) instead of walking uniform permutations.
     """
     from tqdm.auto import tqdm
 
@@ -205,11 +211,15 @@ def fit(
     bar = tqdm(range(cfg.steps), desc="mini train", unit="step")
     running = np.zeros(2)
     tower.train()
+    draw_p = None if draw_weight is None else draw_weight.astype(np.float64) / draw_weight.sum()
     for step in bar:
-        if cursor + cfg.batch_size > n:
-            order, cursor = rng.permutation(n), 0
-        idx = torch.from_numpy(order[cursor : cursor + cfg.batch_size])
-        cursor += cfg.batch_size
+        if draw_p is not None:
+            idx = torch.from_numpy(rng.choice(n, cfg.batch_size, replace=False, p=draw_p))
+        else:
+            if cursor + cfg.batch_size > n:
+                order, cursor = rng.permutation(n), 0
+            idx = torch.from_numpy(order[cursor : cursor + cfg.batch_size])
+            cursor += cfg.batch_size
         x = images[idx].permute(0, 3, 1, 2).float().div_(255.0)
         x = augment(x, cfg, gen)
         if bf16:
@@ -291,6 +301,39 @@ def _versions() -> dict[str, str]:
     return out
 
 
+def _backend_draw_weights(tasks: list[str], frame_task: np.ndarray, weights: dict[str, float]) -> np.ndarray | None:
+    """Per-frame draw weights from per-backend weights (None when none is set); unknown names are refused."""
+    if not weights:
+        return None
+    from marvl_envs.sim import BACKENDS
+
+    reg = catalog.registry()
+    backend_of = [reg.suites[reg.tasks[t].suite].backend for t in tasks]
+    for name, w in weights.items():
+        if name not in BACKENDS:
+            raise ValueError(f"backend weight for {name!r}: not a backend; known: {list(BACKENDS)}")
+        if not w > 0:
+            raise ValueError(f"backend weight for {name!r} is {w}; weights must be > 0")
+        if name not in backend_of:
+            raise ValueError(f"backend weight for {name!r}: none of the training tasks is a {name} task")
+    per_task = np.array([weights.get(b, 1.0) for b in backend_of], np.float64)
+    return per_task[frame_task.astype(np.int64)]
+
+
+def parse_backend_weights(items: list[str] | None) -> tuple[tuple[str, float], ...]:
+    """``["panda=3"]`` -> ``(("panda", 3.0),)`` (the CLI's ``--backend-weight``)."""
+    out = []
+    for item in items or ():
+        name, sep, value = item.partition("=")
+        try:
+            out.append((name, float(value)))
+        except ValueError:
+            sep = ""
+        if not sep or not name:
+            raise ValueError(f"--backend-weight {item!r}: expected BACKEND=WEIGHT, e.g. panda=3")
+    return tuple(out)
+
+
 def _init_weights(init: str | os.PathLike[str]) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
     """State dict and provenance (folder, sha256, architecture) of the weights a run continues from."""
     from safetensors.torch import load_file
@@ -339,6 +382,7 @@ def train_backbone(
     if quick:
         cfg = replace(cfg, steps=min(cfg.steps, 300), batch_size=64, warmup_steps=30, log_every=50)
     task_list = list(tasks) if tasks else (list(QUICK_TASKS) if quick else data_mod.training_tasks())
+    _backend_draw_weights(task_list, np.zeros(0), dict(cfg.backend_weights))  # refuse bad weights before collecting
     collect_cfg = data_mod.CollectConfig(tasks=tuple(task_list), seed=seed)
     if quick:
         collect_cfg = replace(collect_cfg, seeds=(0, 1, 2), noisy_from=2, random_episodes=1, random_steps=20)
@@ -365,9 +409,12 @@ def train_backbone(
     else:
         mean, std = channel_stats(data["frames"], seed=seed)
         arch = {**DEFAULT_ARCH, "input_size": collect_cfg.image_size, "mean": mean, "std": std}
+    draw_weight = _backend_draw_weights(task_list, data["task"], dict(cfg.backend_weights))
     with _torch_settings(cfg.threads):
         progress = np.where(data["source"] == data_mod.SOURCE_RANDOM, 0.0, data["progress"])
-        tower, fit_log = fit(data["frames"], targets, arch, cfg, seed, seconds_budget, progress, init_state)
+        tower, fit_log = fit(
+            data["frames"], targets, arch, cfg, seed, seconds_budget, progress, init_state, draw_weight
+        )
 
     counts = {
         "frames": len(data["frames"]),
@@ -446,8 +493,9 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--end-weight", type=float, default=None)
     p.add_argument("--lr", type=float, default=None)
     p.add_argument("--init", default=None, help="weights folder to continue from ('mini': the shipped weights)")
+    p.add_argument("--backend-weight", action="append", help="BACKEND=WEIGHT: draw that backend's frames more")
     a = p.parse_args(argv)
-    cfg = TrainConfig()
+    cfg = TrainConfig(backend_weights=parse_backend_weights(a.backend_weight))
     if a.steps is not None:
         cfg = replace(cfg, steps=a.steps)
     if a.lr is not None:
