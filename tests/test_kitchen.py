@@ -61,11 +61,20 @@ def test_oracle_completes_the_four_subtasks_in_order_and_rewards_follow(make_env
     assert all(sim.signals()[f"{s.replace(' ', '_')}_done"] == 1.0 for s in KITCHEN_COMPLETE)
 
 
-def test_marvl_stage_index_steps_zero_to_three_on_the_oracle_rollout(make_env):
+def test_marvl_stages_follow_the_subtask_completions_on_the_oracle_rollout(make_env):
     env = make_env(COMPLETE, reward="marvl", backbone="mini", calibration_steps=20)
-    stages = [info["stage"] for _, info in oracle_rollout(env, 0, 150)]
+    steps = oracle_rollout(env, 0, 150)
+    stages = [info["stage"] for _, info in steps]
     assert stages[0] == 0 and max(stages) == 3
     assert stages == sorted(stages) and set(stages) == {0, 1, 2, 3}
+    # stage k+1 begins when the goal image of subtask k is matched: near that subtask's completion, not at the
+    # first frames (mini before it saw the kitchen advanced all three stages within 12 steps)
+    done = [info["tasks_done"] for _, info in steps]
+    for k in (1, 2, 3):
+        began, completed = stages.index(k), done.index(float(k))
+        assert completed - 25 <= began <= completed + 10, (
+            f"stage {k} began at step {began}, subtask {k} done at {completed}"
+        )
 
 
 def test_flat_and_dict_observations(make_env):

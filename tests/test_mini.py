@@ -95,7 +95,7 @@ def test_shipped_config_matches_weights():
     cfg = json.loads((WEIGHTS / "config.json").read_text())
     assert cfg["weights_sha256"] == file_sha256(WEIGHTS / "model.safetensors")
     assert (WEIGHTS / "model.safetensors").stat().st_size < 5 * 2**20
-    assert cfg["held_out"]["cameras"] == ["corner3"]
+    assert cfg["held_out"]["cameras"] == ["corner3", "right"]  # Meta-World's and Franka Kitchen's
     assert not set(cfg["held_out"]["seeds"]) & set(cfg["held_out"]["train_seeds"])
     for key in ("architecture", "input", "text_model", "training", "data"):
         assert key in cfg
