@@ -242,11 +242,12 @@ def test_training_can_continue_from_shipped_weights():
     assert not torch.allclose(fresh.state_dict()[name], state[name], atol=1e-3)
 
 
-def test_continuing_from_a_missing_folder_names_it(tmp_path):
-    from marvl_envs.training.mini.train import _init_weights
+def test_continuing_from_a_missing_folder_names_it_before_collecting(tmp_path):
+    from marvl_envs.training.mini.train import train_backbone
 
     with pytest.raises(BackboneUnavailable, match="does not exist"):
-        _init_weights(tmp_path / "nope")
+        train_backbone(tmp_path / "out", init=tmp_path / "nope", tasks=["reach"], cache_dir=tmp_path / "cache")
+    assert not (tmp_path / "cache").exists() and not (tmp_path / "out").exists()  # nothing collected or written
 
 
 def test_retrained_weights_keep_minis_reward_settings(tmp_path):

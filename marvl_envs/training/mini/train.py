@@ -386,6 +386,15 @@ def train_backbone(
     collect_cfg = data_mod.CollectConfig(tasks=tuple(task_list), seed=seed)
     if quick:
         collect_cfg = replace(collect_cfg, seeds=(0, 1, 2), noisy_from=2, random_episodes=1, random_steps=20)
+    # a bad --init (missing folder, corrupt or mismatched weights) fails here, before the data is collected
+    init_state, init_note = _init_weights(init) if init is not None else (None, None)
+    if init_note is not None:
+        arch = init_note.pop("architecture")
+        if int(arch["input_size"]) != collect_cfg.image_size:
+            raise ValueError(
+                f"init weights {init_note['from']} take {arch['input_size']} px frames but the training data is "
+                f"{collect_cfg.image_size} px; continue from weights of the same input size"
+            )
     t0 = time.perf_counter()
     folder = data_mod.collect(collect_cfg, Path(cache_dir) if cache_dir else None, workers=workers)
     collect_seconds = time.perf_counter() - t0
@@ -397,14 +406,7 @@ def train_backbone(
     targets = progress_targets(
         text_emb, path, data["task"].astype(np.int64), data["stage"].astype(np.int64), data["progress"], data["source"]
     )
-    init_state, init_note = _init_weights(init) if init is not None else (None, None)
     if init_note is not None:
-        arch = init_note.pop("architecture")
-        if int(arch["input_size"]) != collect_cfg.image_size:
-            raise ValueError(
-                f"init weights {init_note['from']} take {arch['input_size']} px frames but the training data is "
-                f"{collect_cfg.image_size} px; continue from weights of the same input size"
-            )
         mean, std = arch["mean"], arch["std"]
     else:
         mean, std = channel_stats(data["frames"], seed=seed)
