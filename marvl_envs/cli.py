@@ -325,15 +325,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, default=Path("marvl-eval"))
     p.set_defaults(func=cmd_eval_reward)
 
-    p = sub.add_parser("train-backbone", help="reproduce the shipped `mini` weights (data generation + training)")
+    p = sub.add_parser("train-backbone", help="train `mini` weights (data generation + training; fresh or continued with --init)")
     p.add_argument("--out", type=Path, default=Path("marvl-mini"), help="output folder for the weights")
     p.add_argument("--quick", action="store_true", help="a small run (minutes) for tests")
     p.add_argument("--seconds", type=float, help="training time budget in seconds")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument(
         "--backends", nargs="+", default=["metaworld", "panda"],
-        help="backends whose tasks to train on (default: metaworld panda, the shipped weights' 56 tasks; 'all' adds "
-        "Fetch and Franka Kitchen)",
+        help="backends whose tasks to train on (default: metaworld panda, the 56 tasks of the shipped weights' first "
+        "step; 'all' adds Fetch and Franka Kitchen, the second step's 68, see README 'The offline mini backbone')",
     )  # fmt: skip
     p.add_argument("--init", help="weights folder to continue training from ('mini': the shipped weights)")
     p.add_argument("--steps", type=int, help="optimiser steps (default 4000; fewer when continuing with --init)")
