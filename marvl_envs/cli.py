@@ -325,7 +325,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, default=Path("marvl-eval"))
     p.set_defaults(func=cmd_eval_reward)
 
-    p = sub.add_parser("train-backbone", help="train `mini` weights (data generation + training; fresh or continued with --init)")
+    p = sub.add_parser("train-backbone", help="train `mini` weights (collect + train; fresh, or continued with --init)")
     p.add_argument("--out", type=Path, default=Path("marvl-mini"), help="output folder for the weights")
     p.add_argument("--quick", action="store_true", help="a small run (minutes) for tests")
     p.add_argument("--seconds", type=float, help="training time budget in seconds")
