@@ -20,11 +20,13 @@ one SAC update. Backbone ``mini``. Ratios matter; absolute numbers move with the
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import platform
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -130,23 +132,27 @@ def main() -> None:
             if env_id.startswith("MARVL-panda-") and MUJOCO_ONLY & set(CONFIGS[config]):
                 print(f"{env_id:22s} {label:20s} skipped (a MuJoCo-only option)", flush=True)
                 continue
-            procs = [
-                subprocess.Popen(
-                    [sys.executable, __file__, "--one", env_id, config, str(seed), "--steps", str(args.steps)],
-                    stdout=subprocess.PIPE,
-                    stderr=subprocess.PIPE,
-                    text=True,
-                    cwd=ROOT,
-                )
-                for seed in range(copies)
-            ]
+            # stderr (progress bars, warnings) goes to files: a full pipe would stall the run not yet read
             done = []
-            for proc in procs:
-                stdout, stderr = proc.communicate()
-                line = [x for x in stdout.splitlines() if x.startswith("RESULT ")]
-                if proc.returncode != 0 or not line:
-                    raise SystemExit(f"{env_id} {label} failed:\n{stderr[-3000:]}")
-                done.append(json.loads(line[0][len("RESULT ") :]))
+            with contextlib.ExitStack() as stack:
+                logs = [stack.enter_context(tempfile.TemporaryFile("w+")) for _ in range(copies)]
+                procs = [
+                    subprocess.Popen(
+                        [sys.executable, __file__, "--one", env_id, config, str(seed), "--steps", str(args.steps)],
+                        stdout=subprocess.PIPE,
+                        stderr=logs[seed],
+                        text=True,
+                        cwd=ROOT,
+                    )
+                    for seed in range(copies)
+                ]
+                for proc, log in zip(procs, logs, strict=True):
+                    stdout, _ = proc.communicate()
+                    line = [x for x in stdout.splitlines() if x.startswith("RESULT ")]
+                    if proc.returncode != 0 or not line:
+                        log.seek(0)
+                        raise SystemExit(f"{env_id} {label} failed:\n{log.read()[-3000:]}")
+                    done.append(json.loads(line[0][len("RESULT ") :]))
             r = {**done[0], "config": label, "steps_per_s": sum(d["steps_per_s"] for d in done)}
             results.append(r)
             print(f"{env_id:22s} {label:20s} {r['steps_per_s']:6.1f} steps/s ({r['loop_ms']:.1f} ms/step"
