@@ -25,13 +25,21 @@ COLOURS = {"sparse": "tab:gray", "dense": "tab:green", "marvl": "tab:blue", "cli
            "marvl-no-cts": "tab:purple"}  # fmt: skip
 
 
-def read(path: Path) -> dict[tuple[str, str], dict[str, dict[int, dict[int, float]]]]:
-    """{(task, camera): {mode: {seed: {step: success_rate}}}}."""
+def read(path: Path, algo: str | None = None) -> dict[tuple[str, str], dict[str, dict[int, dict[int, float]]]]:
+    """{(task, camera): {mode: {seed: {step: success_rate}}}} of one learner's rows (``algo``, e.g. sbx-sac;
+    None: the file must hold one learner only, since two learners' seeds would be averaged into one curve)."""
     runs: dict[tuple[str, str], dict[str, dict[int, dict[int, float]]]] = defaultdict(
         lambda: defaultdict(lambda: defaultdict(dict))
     )
     with path.open() as f:
-        for r in csv.DictReader(f):
+        rows = list(csv.DictReader(f))
+    algos = sorted({r["algo"] for r in rows})
+    if algo is None and len(algos) > 1:
+        raise SystemExit(f"{path} holds rows of several learners {algos}; pick one with --algo")
+    if algo is not None and algo not in algos:
+        raise SystemExit(f"{path} has no rows of --algo {algo!r}; it has {algos}")
+    for r in rows:
+        if algo is None or r["algo"] == algo:
             runs[(r["task"], r["camera"])][r["mode"]][int(r["seed"])][int(r["step"])] = float(r["success_rate"])
     return runs
 
@@ -60,10 +68,11 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=ROOT / "docs" / "rl" / "success.png")
     parser.add_argument("--steps", type=int, default=100_000, help="the budget a finished run reaches")
     parser.add_argument("--title", default="sbx SAC (paper settings), backbone mini, Meta-World goal hidden")
+    parser.add_argument("--algo", help="plot this learner's rows (the algo column, e.g. sbx-sac) if several")
     args = parser.parse_args()
     if not args.results.exists():
         raise SystemExit(f"no results at {args.results}; run examples/rl_comparison.py first")
-    runs = read(args.results)
+    runs = read(args.results, args.algo)
     panels = sorted(runs, key=lambda k: (k[1] != "default", k))
     cols = min(4, len(panels))
     rows_n = -(-len(panels) // cols)

@@ -144,10 +144,12 @@ def merge_results(args: argparse.Namespace, runs: list[Run]) -> int:
                              "success_rate": float(r["success_rate"]),
                              "goal_obs": args.goal_observation if is_metaworld(run.task) else "visible"})  # fmt: skip
     old = []
-    if args.results.exists():  # keep rows of runs outside this invocation's grid
-        ours = {(r["task"], r["camera"] or "default", r["mode"], str(r["seed"])) for r in rows}
+    if args.results.exists():  # keep rows of runs outside this invocation's grid (other learners' included)
+        ours = {(r["task"], r["camera"] or "default", r["mode"], r["algo"], str(r["seed"])) for r in rows}
         with args.results.open() as f:
-            old = [r for r in csv.DictReader(f) if (r["task"], r["camera"], r["mode"], r["seed"]) not in ours]
+            old = [
+                r for r in csv.DictReader(f) if (r["task"], r["camera"], r["mode"], r["algo"], r["seed"]) not in ours
+            ]
     merged = sorted([*old, *rows], key=lambda r: (r["task"], r["camera"], r["mode"], int(r["seed"]), int(r["step"])))
     args.results.parent.mkdir(parents=True, exist_ok=True)
     tmp = args.results.with_suffix(".csv.tmp")
