@@ -163,12 +163,7 @@ def cmd_train_backbone(args: argparse.Namespace) -> int:
     for name in backends or ():
         backend(name)  # an unknown name is refused with the known ones, not silently trained without
     tasks = None if args.quick else training_tasks(backends)
-    try:
-        cfg = TrainConfig(backend_weights=parse_backend_weights(args.backend_weight))
-    except ValueError as exc:
-        raise MarvlError(str(exc)) from None
-    for name, _ in cfg.backend_weights:
-        backend(name)  # an unknown name is refused with the known ones
+    cfg = TrainConfig(backend_weights=parse_backend_weights(args.backend_weight))  # train_backbone checks them
     if args.steps is not None:
         cfg = replace(cfg, steps=args.steps, warmup_steps=min(cfg.warmup_steps, args.steps // 10))
     if args.lr is not None:

@@ -82,10 +82,8 @@ def evaluate_task(
     from marvl_envs.env import MarvlEnv
 
     reg = catalog.registry()
-    options: dict[str, Any] = {} if render_quality is None else {"render_quality": render_quality}
-    env = MarvlEnv(
-        task, reward="sparse", image_size=None if image_size is None else (image_size, image_size), **options
-    )
+    size = None if image_size is None else (image_size, image_size)
+    env = MarvlEnv(task, reward="sparse", image_size=size, render_quality=render_quality)  # None: the suite's
     try:
         specs = {c: reg.camera(task, c) for c in cameras}
         every_cam = {c: reg.camera(task, c) for c in dict.fromkeys([*cameras, *switch_cameras])}

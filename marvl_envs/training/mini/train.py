@@ -36,6 +36,7 @@ import torch.nn.functional as F
 import marvl_envs.training.mini.data as data_mod
 from marvl_envs import catalog
 from marvl_envs.encoders.mini_tower import DEFAULT_ARCH, MiniImageTower
+from marvl_envs.errors import MarvlError
 from marvl_envs.fileio import atomic_write
 
 QUICK_TASKS = ("drawer-open", "button-press-topdown", "reach")
@@ -301,8 +302,8 @@ def _versions() -> dict[str, str]:
     return out
 
 
-def _backend_draw_weights(tasks: list[str], frame_task: np.ndarray, weights: dict[str, float]) -> np.ndarray | None:
-    """Per-frame draw weights from per-backend weights (None when none is set); unknown names are refused."""
+def _per_task_weights(tasks: list[str], weights: dict[str, float]) -> np.ndarray | None:
+    """Each task's draw weight from per-backend weights (None when none is set); bad names or weights are refused."""
     if not weights:
         return None
     from marvl_envs.sim import BACKENDS
@@ -311,13 +312,18 @@ def _backend_draw_weights(tasks: list[str], frame_task: np.ndarray, weights: dic
     backend_of = [reg.suites[reg.tasks[t].suite].backend for t in tasks]
     for name, w in weights.items():
         if name not in BACKENDS:
-            raise ValueError(f"backend weight for {name!r}: not a backend; known: {list(BACKENDS)}")
+            raise MarvlError(f"backend weight for {name!r}: not a backend; known: {list(BACKENDS)}")
         if not w > 0:
-            raise ValueError(f"backend weight for {name!r} is {w}; weights must be > 0")
+            raise MarvlError(f"backend weight for {name!r} is {w}; weights must be > 0")
         if name not in backend_of:
-            raise ValueError(f"backend weight for {name!r}: none of the training tasks is a {name} task")
-    per_task = np.array([weights.get(b, 1.0) for b in backend_of], np.float64)
-    return per_task[frame_task.astype(np.int64)]
+            raise MarvlError(f"backend weight for {name!r}: none of the training tasks is a {name} task")
+    return np.array([weights.get(b, 1.0) for b in backend_of], np.float64)
+
+
+def _backend_draw_weights(tasks: list[str], frame_task: np.ndarray, weights: dict[str, float]) -> np.ndarray | None:
+    """Per-frame draw weights (``frame_task``: each frame's index into ``tasks``), or None when none is set."""
+    per_task = _per_task_weights(tasks, weights)
+    return None if per_task is None else per_task[frame_task.astype(np.int64)]
 
 
 def parse_backend_weights(items: list[str] | None) -> tuple[tuple[str, float], ...]:
@@ -330,7 +336,7 @@ def parse_backend_weights(items: list[str] | None) -> tuple[tuple[str, float], .
         except ValueError:
             sep = ""
         if not sep or not name:
-            raise ValueError(f"--backend-weight {item!r}: expected BACKEND=WEIGHT, e.g. panda=3")
+            raise MarvlError(f"--backend-weight {item!r}: expected BACKEND=WEIGHT, e.g. panda=3")
     return tuple(out)
 
 
@@ -382,16 +388,17 @@ def train_backbone(
     if quick:
         cfg = replace(cfg, steps=min(cfg.steps, 300), batch_size=64, warmup_steps=30, log_every=50)
     task_list = list(tasks) if tasks else (list(QUICK_TASKS) if quick else data_mod.training_tasks())
-    _backend_draw_weights(task_list, np.zeros(0), dict(cfg.backend_weights))  # refuse bad weights before collecting
+    _per_task_weights(task_list, dict(cfg.backend_weights))  # bad weights are refused before collecting
     collect_cfg = data_mod.CollectConfig(tasks=tuple(task_list), seed=seed)
     if quick:
         collect_cfg = replace(collect_cfg, seeds=(0, 1, 2), noisy_from=2, random_episodes=1, random_steps=20)
     # a bad --init (missing folder, corrupt or mismatched weights) fails here, before the data is collected
     init_state, init_note = _init_weights(init) if init is not None else (None, None)
+    arch: dict[str, Any] | None = None  # None: a fresh tower, normalised by the collected frames' statistics
     if init_note is not None:
         arch = init_note.pop("architecture")
         if int(arch["input_size"]) != collect_cfg.image_size:
-            raise ValueError(
+            raise MarvlError(
                 f"init weights {init_note['from']} take {arch['input_size']} px frames but the training data is "
                 f"{collect_cfg.image_size} px; continue from weights of the same input size"
             )
@@ -406,11 +413,10 @@ def train_backbone(
     targets = progress_targets(
         text_emb, path, data["task"].astype(np.int64), data["stage"].astype(np.int64), data["progress"], data["source"]
     )
-    if init_note is not None:
-        mean, std = arch["mean"], arch["std"]
-    else:
+    if arch is None:
         mean, std = channel_stats(data["frames"], seed=seed)
         arch = {**DEFAULT_ARCH, "input_size": collect_cfg.image_size, "mean": mean, "std": std}
+    mean, std = arch["mean"], arch["std"]
     draw_weight = _backend_draw_weights(task_list, data["task"], dict(cfg.backend_weights))
     with _torch_settings(cfg.threads):
         progress = np.where(data["source"] == data_mod.SOURCE_RANDOM, 0.0, data["progress"])
