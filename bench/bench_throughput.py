@@ -98,9 +98,9 @@ def vector_vs_hand(backbone: str, steps: int, num_envs: int, device: str) -> Non
     hand = timed(hand_step, max(3, steps // 4))
     for e in raw:
         e.close()
-    # bf16 pays off only where the CPU has bf16 units (AMX / AVX512-BF16); measure both and report each
-    # then the opt-in levers on top, each in fp32 (bf16 pays only with bf16 units): render_quality="decimated"
-    # (render-only simplified meshes) and runtime="openvino" (where installed) for the image tower
+    # bf16 pays off only where the CPU has bf16 units (AMX / AVX512-BF16); measure both and report each, then the
+    # opt-in levers in fp32: render_quality="decimated" (render-only simplified meshes) and runtime="openvino"
+    # (where installed) for the image tower
     variants = [("fp32", "fast", "torch"), ("bf16", "fast", "torch"), ("fp32", "decimated", "torch")]
     if importlib.util.find_spec("openvino") is not None:
         variants += [("fp32", "fast", "openvino"), ("fp32", "decimated", "openvino")]

@@ -284,3 +284,24 @@ def test_backend_weights_draw_a_backends_frames_more_often():
         _backend_draw_weights(["reach"], frame_task[:3], {"panda": 2.0})
     with pytest.raises(ValueError, match="must be > 0"):
         _backend_draw_weights(tasks, frame_task, {"panda": 0.0})
+
+
+def test_fit_draws_only_frames_with_weight():
+    # frames of weight 0 are never drawn: give them NaN targets, which would turn the weights NaN if one were
+    import torch
+
+    from marvl_envs.encoders.mini_tower import DEFAULT_ARCH
+    from marvl_envs.training.mini.train import TrainConfig, fit
+
+    rng = np.random.default_rng(0)
+    frames = rng.integers(0, 256, (16, 64, 64, 3), dtype=np.uint8)
+    targets = rng.normal(size=(16, 384)).astype(np.float32)
+    targets /= np.linalg.norm(targets, axis=1, keepdims=True)
+    targets[8:] = np.nan
+    weight = np.r_[np.ones(8), np.zeros(8)]
+    arch = {**DEFAULT_ARCH, "input_size": 64, "mean": [0.5] * 3, "std": [0.25] * 3}
+    cfg = TrainConfig(steps=3, batch_size=8, warmup_steps=1, bf16=False)
+    weighted, _ = fit(frames, targets, arch, cfg, seed=0, draw_weight=weight)
+    uniform, _ = fit(frames, targets, arch, cfg, seed=0)
+    assert all(torch.isfinite(p).all() for p in weighted.parameters())
+    assert not all(torch.isfinite(p).all() for p in uniform.parameters())  # uniform epochs draw the NaN frames
