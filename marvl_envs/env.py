@@ -105,7 +105,7 @@ class MarvlEnv(gym.Env):
         backbone: encoder spec (``openclip:ViT-B-32@laion2b_s34b_b79k``, ``mini``, ``tiny-random``,
             ...); default ``$MARVL_BACKBONE`` or the paper's CLIP.
         render_mode: ``"rgb_array"`` returns the frame the reward model sees.
-        render_quality: ``full`` | ``no-msaa`` | ``fast`` (MuJoCo only; default from the registry).
+        render_quality: ``full`` | ``no-msaa`` | ``fast`` | ``decimated`` (MuJoCo only; default from the registry).
         image_size: ``(height, width)`` or one int for a square frame, each 16..MAX_IMAGE_SIDE; ``"auto"``
             (default): VLM modes render at twice the encoder's input size, at most the suite's (``mini``: 128,
             CLIP ViT-B-32: 224), other modes at the suite's size (224); see README "Frame size".
