@@ -268,6 +268,51 @@ def test_retrained_weights_keep_minis_reward_settings(tmp_path):
         env.close()
 
 
+def test_calibration_made_with_other_weights_is_not_reused(tmp_path, monkeypatch):
+    # The spec "mini" names different weights in different package versions (and `mini:<dir>` after a
+    # retrain in place): a threshold calibrated with the old weights must not gate the new ones' scores.
+    import shutil
+
+    import gymnasium as gym
+    from safetensors.numpy import load_file, save_file
+
+    pytest.importorskip("metaworld")
+    from marvl_envs.calibrate import calibrate
+    from marvl_envs.encoders.mini import file_sha256
+    from marvl_envs.reward.calibration import CalibrationStale
+
+    monkeypatch.setenv("MARVL_CACHE", str(tmp_path / "cache"))
+    folder = tmp_path / "retrained"
+    shutil.copytree(shipped_weights_dir(), folder)
+    spec, env_id = f"mini:{folder}", "MARVL-reach-v0"
+    made = calibrate(env_id, steps=6, backbone=spec)
+
+    def first_info(**kwargs):
+        env = gym.make(env_id, backbone=spec, **kwargs)
+        try:
+            env.reset(seed=0)
+            return env.step(env.action_space.sample())[4]
+        finally:
+            env.close()
+
+    assert not first_info(calibration="auto")["calibrating"]  # same weights: the file is found and used
+    state = load_file(str(folder / "model.safetensors"))  # "retrain" in place: other weights, same spec
+    name = sorted(state)[0]
+    state[name] = state[name] + np.float32(1e-3)
+    save_file(state, str(folder / "model.safetensors"))
+    config = json.loads((folder / "config.json").read_text())
+    config["weights_sha256"] = file_sha256(folder / "model.safetensors")
+    (folder / "config.json").write_text(json.dumps(config))
+    clear_encoder_cache()
+    try:
+        with pytest.warns(UserWarning, match=r"params\.weights"):
+            assert first_info(calibration="auto")["calibrating"]  # not reused: calibrates online
+        with pytest.raises(CalibrationStale, match=r"params\.weights"):
+            gym.make(env_id, backbone=spec, calibration=made)
+    finally:
+        clear_encoder_cache()
+
+
 def test_backend_weights_draw_a_backends_frames_more_often():
     from marvl_envs.training.mini.train import _backend_draw_weights, parse_backend_weights
 

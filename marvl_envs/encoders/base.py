@@ -173,6 +173,14 @@ class Encoder(ABC):
         with self._text_lock:
             self._text_cache.clear()
 
+    @property
+    def weights_id(self) -> str | None:
+        """What identifies the weights beyond the spec, for files keyed on them (calibration): None where the
+        spec names them fully (an open_clip ``arch@pretrained`` tag, ``tiny-random``'s fixed seed). Encoders
+        whose weights can change under the same spec (``mini`` across package versions, a folder retrained
+        in place) return their weights' sha256, so a threshold made with other weights is not reused."""
+        return None
+
     def __repr__(self) -> str:
         fields = f"spec={self.spec!r}, embed_dim={self.embed_dim}, device={self.device!r}, precision={self.precision!r}"
         return f"{type(self).__name__}({fields})"

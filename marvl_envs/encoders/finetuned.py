@@ -100,6 +100,13 @@ class FinetunedEncoder(TorchEncoder):
         """The spec whose registry ``by_backbone`` reward settings apply: the base backbone's."""
         return self.base.spec
 
+    @property
+    def weights_id(self) -> str:
+        """The scene encoder's sha256 (the folder can be fine-tuned again in place), with the base's own id
+        when it has one (its text tower embeds the stage texts)."""
+        base = self.base.weights_id
+        return str(self.config["weights_sha256"]) + (f"+{base}" if base else "")
+
     def _encode_image_batch(self, images: np.ndarray) -> np.ndarray:
         return self._features(self.tower, self._to_input(images, self._side))
 

@@ -161,6 +161,7 @@ class MiniEncoder(TorchEncoder):
             device=device, precision=precision,
         )  # fmt: skip
         self.weights_dir, self.config = folder, config
+        self._weights_sha256 = str(config.get("weights_sha256") or file_sha256(weights))
         self.input_size = self._side = int(arch["input_size"])
         self._resize = resize_frames
         tower = MiniImageTower(arch)
@@ -184,6 +185,12 @@ class MiniEncoder(TorchEncoder):
         cosines sit where the shipped weights' do); without this ``mini:<dir>`` fell back to the paper's
         CLIP-tuned ``stage_threshold`` (0.997), which a ``mini`` tower rarely reaches."""
         return "mini"
+
+    @property
+    def weights_id(self) -> str:
+        """The image tower's sha256 (checked against config.json at load): the shipped ``mini`` changes with
+        the package version under the same spec."""
+        return self._weights_sha256
 
     def _encode_image_batch(self, images: np.ndarray) -> np.ndarray:
         return self._features(self.tower, self._resize(images, self._side))

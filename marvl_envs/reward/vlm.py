@@ -112,6 +112,9 @@ class VlmReward:
         }
         if frames.pybullet_renderer != "tiny":  # keyed only when not Tiny, so files made before the choice stay valid
             params["pybullet_renderer"] = frames.pybullet_renderer
+        weights = self.encoder.weights_id
+        if weights is not None:  # keyed only where the spec does not name the weights (files stay valid otherwise)
+            params["weights"] = _digest([weights])
         if self.goals.frames is not None:
             params["goal_images"] = _digest([image_sha256(g) for g in self.goals.frames.stages])
         return CalibrationKey(task.name, camera.name, self.backbone, self.mode.name, params)
