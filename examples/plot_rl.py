@@ -38,9 +38,14 @@ def read(path: Path, algo: str | None = None) -> dict[tuple[str, str], dict[str,
         raise SystemExit(f"{path} holds rows of several learners {algos}; pick one with --algo")
     if algo is not None and algo not in algos:
         raise SystemExit(f"{path} has no rows of --algo {algo!r}; it has {algos}")
+    layouts: dict[tuple[str, str], set[str]] = defaultdict(set)
     for r in rows:
         if algo is None or r["algo"] == algo:
             runs[(r["task"], r["camera"])][r["mode"]][int(r["seed"])][int(r["step"])] = float(r["success_rate"])
+            layouts[(r["task"], r["camera"])].add(r.get("layout") or "episode")  # files before the column: episode
+    mixed = {label(*cell): sorted(v) for cell, v in layouts.items() if len(v) > 1}
+    if mixed:  # a fixed layout and per-episode layouts are different tasks: never one curve
+        raise SystemExit(f"{path} mixes task layouts in one panel {mixed}; keep each layout's rows in its own file")
     return runs
 
 
@@ -67,7 +72,7 @@ def main() -> None:
     parser.add_argument("--results", type=Path, default=ROOT / "docs" / "rl" / "results.csv")
     parser.add_argument("--out", type=Path, default=ROOT / "docs" / "rl" / "success.png")
     parser.add_argument("--steps", type=int, default=100_000, help="the budget a finished run reaches")
-    parser.add_argument("--title", default="sbx SAC (paper settings), backbone mini, Meta-World goal hidden")
+    parser.add_argument("--title", default="sbx SAC (paper settings), backbone mini, Meta-World goal hidden (one layout per seed)")
     parser.add_argument("--algo", help="plot this learner's rows (the algo column, e.g. sbx-sac) if several")
     args = parser.parse_args()
     if not args.results.exists():

@@ -23,6 +23,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import marvl_envs
 from marvl_envs.threads import THREAD_VARS
@@ -33,7 +34,7 @@ DEFAULT_MODES = ("sparse", "marvl", "dense")
 UNGATED = ("sparse", "dense", "clip", "vlmrm", "tdp", "marvl-no-cts")  # modes with no CTS threshold to calibrate
 # outside the work tree, which a new session lays anew; checkpoints and logs live here, results in git
 DEFAULT_RUNS = Path(os.environ.get("MARVL_CACHE", Path.home() / ".cache" / "marvl_envs")).expanduser() / "rl-runs"
-COLUMNS = ("task", "camera", "mode", "algo", "seed", "step", "success_rate", "goal_obs")
+COLUMNS = ("task", "camera", "mode", "algo", "seed", "step", "success_rate", "goal_obs", "layout")
 
 
 @dataclass(frozen=True)
@@ -47,6 +48,12 @@ class Run:
     def env_id(self) -> str:
         return marvl_envs.env_id(self.task, self.camera)
 
+    def layout(self, goal_observation: str) -> str:
+        """``fixed`` (the paper's hidden-goal protocol: one layout per seed, the run seed's) or ``episode``."""
+        from marvl_envs.env import layout_for
+
+        return layout_for(self.env_id, goal_observation if is_metaworld(self.task) else None)
+
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -56,7 +63,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--extra", nargs="*", default=[], help="more runs as task[@camera]:mode (every seed)")
     p.add_argument("--steps", type=int, default=100_000)
     p.add_argument("--eval-every", type=int, default=5000)
-    p.add_argument("--eval-episodes", type=int, default=10)
+    p.add_argument("--eval-episodes", type=int, help="default: train.py's (1 on a fixed layout, else 10)")
     p.add_argument("--learning-starts", type=int, default=2000, help="random warm-up steps (paper: 10k of 1M)")
     p.add_argument("--calibration-steps", type=int, default=5000, help="random-action steps for marvl calibrate")
     p.add_argument("--lib", default="sbx")
@@ -92,7 +99,9 @@ def is_metaworld(task: str) -> bool:
 
 
 def run_dir(args: argparse.Namespace, run: Run) -> Path:
-    return args.out / f"{run.env_id}-{args.lib}-{args.algo}-{run.mode}-{args.backbone}-s{run.seed}"
+    # fixed-layout runs are named apart from the per-episode-layout runs of earlier sessions (not resumed)
+    tag = "-fixed" if run.layout(args.goal_observation) == "fixed" else ""
+    return args.out / f"{run.env_id}-{args.lib}-{args.algo}-{run.mode}-{args.backbone}-s{run.seed}{tag}"
 
 
 def train_command(args: argparse.Namespace, run: Run) -> list[str]:
@@ -100,17 +109,22 @@ def train_command(args: argparse.Namespace, run: Run) -> list[str]:
            "--lib", args.lib, "--algo", args.algo, "--backbone", args.backbone, "--seed", str(run.seed),
            "--steps", str(args.steps), "--learning-starts", str(args.learning_starts), "--threads", "1",
            "--out", str(args.out), "--name", run_dir(args, run).name, "--log-interval", "10",
-           "--eval-every", str(args.eval_every), "--eval-episodes", str(args.eval_episodes)]  # fmt: skip
+           "--eval-every", str(args.eval_every)]  # fmt: skip
+    if args.eval_episodes is not None:
+        cmd += ["--eval-episodes", str(args.eval_episodes)]
     if is_metaworld(run.task):
         cmd += ["--goal-observation", args.goal_observation]
     return cmd
 
 
 def calibrate(args: argparse.Namespace, run: Run) -> None:
-    """``marvl calibrate`` once per (id, mode) for gated modes; its file is what ``calibration="auto"`` finds."""
+    """``marvl calibrate`` once per (id, mode) for gated modes, and per seed on a fixed layout (train.py sets
+    ``layout_seed`` to the run seed); its file is what ``calibration="auto"`` finds."""
     if run.mode in UNGATED:
         return
-    marker = args.out / "calibrated" / f"{run.env_id}-{run.mode}-{args.backbone}-{args.calibration_steps}.done"
+    fixed = run.layout(args.goal_observation) == "fixed"
+    tag = f"-layout{run.seed}" if fixed else ""
+    marker = args.out / "calibrated" / f"{run.env_id}-{run.mode}-{args.backbone}-{args.calibration_steps}{tag}.done"
     if marker.exists():
         return
     marker.parent.mkdir(parents=True, exist_ok=True)
@@ -118,6 +132,8 @@ def calibrate(args: argparse.Namespace, run: Run) -> None:
            "--reward", run.mode, "--steps", str(args.calibration_steps)]  # fmt: skip
     if is_metaworld(run.task):
         cmd += ["--option", f"goal_observation={args.goal_observation}"]
+    if fixed:
+        cmd += ["--option", f"layout_seed={run.seed}"]
     print("calibrating:", " ".join(cmd[2:]), flush=True)
     with (marker.parent / "calibrate.log").open("ab") as log:
         subprocess.run(cmd, check=True, env=one_thread_env(), cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
@@ -142,14 +158,13 @@ def merge_results(args: argparse.Namespace, runs: list[Run]) -> int:
                 rows.append({"task": run.task, "camera": run.camera or "default", "mode": run.mode,
                              "algo": f"{args.lib}-{args.algo}", "seed": run.seed, "step": int(r["step"]),
                              "success_rate": float(r["success_rate"]),
-                             "goal_obs": args.goal_observation if is_metaworld(run.task) else "visible"})  # fmt: skip
+                             "goal_obs": args.goal_observation if is_metaworld(run.task) else "visible",
+                             "layout": run.layout(args.goal_observation)})  # fmt: skip
     old = []
     if args.results.exists():  # keep rows of runs outside this invocation's grid (other learners' included)
-        ours = {(r["task"], r["camera"] or "default", r["mode"], r["algo"], str(r["seed"])) for r in rows}
+        ours = {row_key(r) for r in rows}
         with args.results.open() as f:
-            old = [
-                r for r in csv.DictReader(f) if (r["task"], r["camera"], r["mode"], r["algo"], r["seed"]) not in ours
-            ]
+            old = [r for r in csv.DictReader(f) if row_key(r) not in ours]
     merged = sorted([*old, *rows], key=lambda r: (r["task"], r["camera"], r["mode"], int(r["seed"]), int(r["step"])))
     args.results.parent.mkdir(parents=True, exist_ok=True)
     tmp = args.results.with_suffix(".csv.tmp")
@@ -161,18 +176,22 @@ def merge_results(args: argparse.Namespace, runs: list[Run]) -> int:
     return len(merged)
 
 
-def result_key(run: Run) -> tuple[str, str, str, str]:
-    return run.task, run.camera or "default", run.mode, str(run.seed)
+def row_key(row: dict[str, Any]) -> tuple[str, ...]:
+    """The run a results row belongs to: task, camera, mode, learner, seed and layout."""
+    return tuple(str(row[k]) for k in ("task", "camera", "mode", "algo", "seed", "layout"))
 
 
-def finished_in_results(args: argparse.Namespace) -> set[tuple[str, str, str, str]]:
+def result_key(args: argparse.Namespace, run: Run) -> tuple[str, ...]:
+    return (run.task, run.camera or "default", run.mode, f"{args.lib}-{args.algo}", str(run.seed),
+            run.layout(args.goal_observation))  # fmt: skip
+
+
+def finished_in_results(args: argparse.Namespace) -> set[tuple[str, ...]]:
     """Runs whose rows in ``args.results`` reach the budget: done, even if their run folder is gone."""
     if not args.results.exists():
         return set()
-    algo = f"{args.lib}-{args.algo}"
     with args.results.open() as f:
-        return {(r["task"], r["camera"], r["mode"], r["seed"]) for r in csv.DictReader(f)
-                if r["algo"] == algo and int(r["step"]) >= args.steps}  # fmt: skip
+        return {row_key(r) for r in csv.DictReader(f) if int(r["step"]) >= args.steps}
 
 
 def git_commit(path: Path, message: str) -> None:
@@ -188,7 +207,7 @@ def main(argv: list[str] | None = None) -> None:
     args = parse_args(argv)
     runs = grid(args)
     finished = finished_in_results(args)
-    todo = [r for r in runs if not (run_dir(args, r) / "done.json").exists() and result_key(r) not in finished]
+    todo = [r for r in runs if not (run_dir(args, r) / "done.json").exists() and result_key(args, r) not in finished]
     print(f"{len(runs)} runs in the grid, {len(runs) - len(todo)} done, {len(todo)} to go", flush=True)
     if args.dry_run:
         for r in todo:

@@ -8,6 +8,10 @@
 - Every ``--eval-every`` steps: ``--eval-episodes`` episodes on a separate env (reward ``sparse``, so it
   renders nothing; fixed seeds from 10000; the deterministic policy). Success rate = fraction of episodes
   with any successful step; rows go to ``<run>/evals.csv``.
+- Task layout: where the env's layout is fixed (Meta-World's hidden goal, the paper's protocol), the
+  training and evaluation envs share ``layout_seed`` (default: the run seed), so the policy is evaluated
+  on the task it trained on, as FuRL does; the evaluation episodes are then the same episode (fixed
+  layout, deterministic policy and simulator), so ``--eval-episodes`` defaults to 1 there (10 otherwise).
 - Resumable: at each evaluation the model and its replay buffer go to ``<run>/checkpoint/`` (atomically
   replaced); run the same command again after an interruption and it continues from there. A finished
   run writes ``<run>/done.json`` and is skipped. The episode in progress at the interruption is lost.
@@ -53,7 +57,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--goal-observation", choices=("hidden", "visible"), help="Meta-World (default: hidden)")
     parser.add_argument("--image-size", type=int, help="square frame side (default: the encoder's input size)")
     parser.add_argument("--eval-every", type=int, default=5000)
-    parser.add_argument("--eval-episodes", type=int, default=10)
+    parser.add_argument(
+        "--eval-episodes", type=int, help="episodes per evaluation (default: 1 on a fixed layout, else 10)"
+    )
+    parser.add_argument("--layout", choices=("fixed", "episode"), help="task layout (default: the env's)")
+    parser.add_argument("--layout-seed", type=int, help="seed of a fixed layout (default: --seed)")
     parser.add_argument(
         "--pause-at", type=int, help="stop after the checkpoint at this step; the same command without it resumes"
     )
@@ -68,9 +76,33 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     if args.threads < 0:
         parser.error("--threads must be >= 0")
     for flag in ("steps", "eval_every", "eval_episodes", "n_envs"):
-        if getattr(args, flag) < 1:
+        if getattr(args, flag) is not None and getattr(args, flag) < 1:
             parser.error(f"--{flag.replace('_', '-')} must be >= 1")
     return args
+
+
+def resolve_layout_args(args: argparse.Namespace) -> None:
+    """Is the env's layout fixed (then the eval env shares its layout_seed)? Called after limit_threads: it
+    imports marvl_envs.env (numpy, gymnasium)."""
+    import marvl_envs  # noqa: F401  (registers the ids layout_for looks up)
+    from marvl_envs.env import layout_for
+
+    try:
+        args.fixed_layout = layout_for(args.env, args.goal_observation, args.layout) == "fixed"
+    except ValueError as exc:  # an unknown id: a MarvlError
+        raise SystemExit(f"--env: {exc}") from None
+    if args.layout_seed is not None and not args.fixed_layout:
+        raise SystemExit("--layout-seed applies to a fixed layout; this env draws a new layout every episode")
+    if args.eval_episodes is None:
+        args.eval_episodes = 1 if args.fixed_layout else 10
+
+
+def layout_options(args: argparse.Namespace) -> dict[str, Any]:
+    """The layout make options the training env and the evaluation env share."""
+    options: dict[str, Any] = {} if args.layout is None else {"layout": args.layout}
+    if args.fixed_layout:
+        options["layout_seed"] = args.seed if args.layout_seed is None else args.layout_seed
+    return options
 
 
 def run_name(args: argparse.Namespace) -> str:
@@ -90,7 +122,7 @@ def algorithm_class(lib: str, algo: str) -> Any:
 
 
 def env_options(args: argparse.Namespace) -> dict[str, Any]:
-    options: dict[str, Any] = {"reward": args.reward, "terminate_on_success": False}
+    options: dict[str, Any] = {"reward": args.reward, "terminate_on_success": False, **layout_options(args)}
     if args.goal_observation:
         options["goal_observation"] = args.goal_observation
     if args.image_size:
@@ -159,7 +191,7 @@ def make_callbacks(args: argparse.Namespace, run_dir: Path) -> list[Any]:
 
         def __init__(self) -> None:
             super().__init__()
-            options: dict[str, Any] = {"reward": "sparse", "terminate_on_success": True}
+            options: dict[str, Any] = {"reward": "sparse", "terminate_on_success": True, **layout_options(args)}
             if args.goal_observation:
                 options["goal_observation"] = args.goal_observation
             self.eval_env = gym.make(args.env, **options)
@@ -250,6 +282,7 @@ def main(argv: list[str] | None = None) -> None:
     args = parse_args(argv)
     if args.threads:
         limit_threads(args.threads)  # before jax / torch / mujoco start their pools
+    resolve_layout_args(args)
     from stable_baselines3.common.logger import configure
 
     from marvl_envs.sb3 import make_sb3_vec_env

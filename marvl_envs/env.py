@@ -28,7 +28,7 @@ from marvl_envs.reward.modes import RewardMode, get_mode, resolve_params
 from marvl_envs.reward.vlm import FrameSetup
 from marvl_envs.sim import SimOptions, backend
 from marvl_envs.sim.base import SimAdapter
-from marvl_envs.specs import GOAL_MODES, GOAL_OBSERVATIONS, RENDER_QUALITIES, CameraSpec
+from marvl_envs.specs import GOAL_MODES, GOAL_OBSERVATIONS, LAYOUTS, RENDER_QUALITIES, CameraSpec
 
 INVALID_ACTION_POLICIES = ("raise", "clip")
 
@@ -51,6 +51,34 @@ class SimStep:
 MIN_IMAGE_SIDE = 16  # smaller frames carry no picture any encoder can use
 AUTO_RENDER_SCALE = 2  # "auto" renders at this multiple of the encoder's input size (see resolve_image_size)
 MAX_IMAGE_SIDE = 1024  # one 1024 px software render is already ~0.3 s; beyond it a typo is likelier than intent
+
+
+def resolve_layout(goal_observation: str, layout: str | None, layout_seed: Any) -> str:
+    """The task layout of an env: ``layout`` if given, else ``fixed`` for a hidden goal and ``episode`` otherwise.
+
+    A hidden goal comes with one layout for every episode, as Meta-World's goal-hidden envs (their task
+    vector frozen at construction) and the paper's protocol (FuRL's fixed-goal tasks, evaluated on the
+    training seed's layout) have it: a policy that cannot see the goal can learn where it is only if it
+    stays put. A new hidden goal every episode would leave reach, push, ... unlearnable whatever the reward.
+
+    Example:
+        >>> resolve_layout("hidden", None, None), resolve_layout("visible", None, None)
+        ('fixed', 'episode')
+    """
+    if layout is not None and layout not in LAYOUTS:
+        raise unknown_choice("layout", layout, LAYOUTS)
+    if layout_seed is not None:
+        if isinstance(layout_seed, (bool, np.bool_)) or not isinstance(layout_seed, (int, np.integer)):
+            raise MarvlError(f"layout_seed={layout_seed!r}: expected an integer seed (or None)")
+        if not 0 <= int(layout_seed) < 2**31 - 1:
+            raise MarvlError(f"layout_seed={layout_seed!r}: expected a seed in [0, 2**31 - 1)")
+        if layout == "episode":
+            raise MarvlError(
+                f'layout_seed={layout_seed!r} with layout="episode": a new layout is drawn every episode, so there is '
+                'no layout to seed; drop layout_seed, or use layout="fixed"'
+            )
+        return "fixed"
+    return layout or ("fixed" if goal_observation == "hidden" else "episode")
 
 
 def check_image_size(image_size: Any) -> tuple[int, int] | None:
@@ -112,6 +140,12 @@ class MarvlEnv(gym.Env):
         observation: ``"flat"`` (default) or ``"dict"`` (Panda-Gym's own Dict form).
         goal_observation: Meta-World: ``"hidden"`` (default; the goal position entries obs[-3:] are
             zero, the paper's hidden-goal protocol) or ``"visible"``. Panda keeps its desired goal.
+        layout: ``"fixed"``: every episode has the same task layout (goal and object positions), drawn
+            from ``layout_seed``, or else from the last ``reset(seed=...)`` (an unseeded reset keeps it);
+            ``"episode"``: a new layout every episode. Default: ``fixed`` with a hidden goal (Meta-World's
+            default, the paper's protocol: see :func:`resolve_layout`), ``episode`` otherwise.
+        layout_seed: the seed of a fixed layout (implies ``layout="fixed"``): a training env and its
+            evaluation env given the same ``layout_seed`` see the same task whatever their reset seeds.
         pybullet_renderer: Panda: ``"tiny"`` (default, from the registry) or ``"egl"`` (README "Render quality").
         terminate_on_success: end the episode at the first successful step (default False: the
             backend's episode length, as Meta-World's benchmark protocol does).
@@ -145,6 +179,8 @@ class MarvlEnv(gym.Env):
         image_size: tuple[int, int] | int | str | None = "auto",
         observation: str = "flat",
         goal_observation: str | None = None,
+        layout: str | None = None,
+        layout_seed: int | None = None,
         pybullet_renderer: str | None = None,
         terminate_on_success: bool = False,
         invalid_action: str = "clip",
@@ -197,6 +233,8 @@ class MarvlEnv(gym.Env):
             image_size=image_size,
             observation=observation,
             goal_observation=goal_observation,
+            layout=layout,
+            layout_seed=layout_seed,
             pybullet_renderer=pybullet_renderer,
             terminate_on_success=terminate_on_success,
             invalid_action=invalid_action,
@@ -215,6 +253,11 @@ class MarvlEnv(gym.Env):
         if goal_observation is not None and goal_observation not in GOAL_OBSERVATIONS:
             raise unknown_choice("goal_observation", goal_observation, GOAL_OBSERVATIONS)
         self.goal_observation = goal_observation
+        # the backend's default goal observation is the first it offers (Meta-World: hidden)
+        effective_goal = goal_observation or backend(suite.backend).goal_observations[0]
+        self.layout = resolve_layout(effective_goal, layout, layout_seed)
+        self.layout_seed = None if layout_seed is None else int(layout_seed)
+        self._fixed_episode_seed: int | None = None  # a fixed layout's backend seed once drawn
         self.pybullet_renderer = pybullet_renderer
         self.mode: RewardMode = get_mode(reward or reg.reward.get("mode", "marvl"))  # before building a simulator
         encoder = None
@@ -233,7 +276,7 @@ class MarvlEnv(gym.Env):
             self.reward_model = build_vlm_reward(
                 task=self.task_spec,
                 camera=self.camera_spec,
-                frames=FrameSetup(self.image_size, quality, getattr(self.sim, "renderer", "tiny")),
+                frames=FrameSetup(self.image_size, quality, getattr(self.sim, "renderer", "tiny"), self._layout_key()),
                 options=SimOptions(quality, observation, goal_observation, pybullet_renderer),
                 encoder=encoder,
                 backbone=backbone,
@@ -269,6 +312,12 @@ class MarvlEnv(gym.Env):
             return spec
         raise MarvlError(f"camera: expected a camera name or a pose dict, got {type(camera).__name__}")
 
+    def _layout_key(self) -> str:
+        """What the frames' layouts are, for the calibration key: ``episode``, ``fixed`` or ``fixed:<seed>``."""
+        if self.layout == "fixed" and self.layout_seed is not None:
+            return f"fixed:{self.layout_seed}"
+        return self.layout
+
     @property
     def camera_name(self) -> str:
         return self.camera_spec.name
@@ -290,8 +339,16 @@ class MarvlEnv(gym.Env):
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
         super().reset(seed=seed)
         # one backend seed per episode, drawn from our own RNG: reproducible from reset(seed=...) and
-        # lets a scratch simulator rebuild this episode's exact initial state (episode goals)
-        episode_seed = int(self.np_random.integers(0, 2**31 - 1))
+        # lets a scratch simulator rebuild this episode's exact initial state (episode goals). A backend's
+        # layout is a function of its seed, so a fixed layout is the same backend seed every episode.
+        if self.layout == "fixed" and self.layout_seed is not None:
+            episode_seed = self.layout_seed
+        elif self.layout == "fixed" and seed is None and self._fixed_episode_seed is not None:
+            episode_seed = self._fixed_episode_seed
+        else:
+            episode_seed = int(self.np_random.integers(0, 2**31 - 1))
+            if self.layout == "fixed":
+                self._fixed_episode_seed = episode_seed
         obs, _ = self.sim.reset(episode_seed, fresh=seed is not None)
         self.episode_seed = episode_seed
         self._steps, self._needs_reset = 0, False
@@ -407,6 +464,22 @@ class MarvlEnv(gym.Env):
             self.reward_model.calibrator.load_state_dict(state["calibration_state"])
 
 
+def layout_for(env_id: str, goal_observation: str | None = None, layout: str | None = None) -> str:
+    """The layout ``gym.make(env_id, goal_observation=..., layout=...)`` has, without building it (``fixed`` or
+    ``episode``; see :func:`resolve_layout`): a training script passes ``layout_seed`` only where it applies.
+
+    Example:
+        >>> layout_for("MARVL-reach-v0"), layout_for("MARVL-reach-v0", "visible"), layout_for("MARVL-panda-reach-v0")
+        ('fixed', 'episode', 'episode')
+    """
+    if env_id not in catalog.env_ids():
+        raise unknown_choice("env id", env_id, catalog.env_ids(), "see marvl_envs.ENV_IDS or `marvl list`")
+    task, _ = catalog.id_target(env_id)
+    reg = catalog.registry()
+    goal = goal_observation or backend(reg.suites[reg.tasks[task].suite].backend).goal_observations[0]
+    return resolve_layout(goal, layout, None)
+
+
 def make_options() -> tuple[str, ...]:
     """The gym.make keyword options MarvlEnv takes, read off its signature (so the list cannot drift);
     ``task`` and ``id_camera`` come from the env id, not the user."""
@@ -418,4 +491,4 @@ def make_options() -> tuple[str, ...]:
     )
 
 
-__all__ = ["MarvlEnv", "SimStep", "make_adapter"]
+__all__ = ["MarvlEnv", "SimStep", "layout_for", "make_adapter", "resolve_layout"]

@@ -17,6 +17,7 @@ CAMERA_KINDS = ("named", "pose", "orbit")
 GOAL_MODES = ("fixed", "episode")
 RENDER_QUALITIES = ("full", "no-msaa", "fast", "decimated")
 GOAL_OBSERVATIONS = ("hidden", "visible")  # Meta-World: is obs[-3:] (the goal position) shown
+LAYOUTS = ("fixed", "episode")  # one task layout (goal, object positions) for every episode, or a new one each
 
 
 @dataclass(frozen=True)

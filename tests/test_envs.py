@@ -269,8 +269,10 @@ def test_unseeded_resets_continue_the_seeded_sequence(make_env, env_id):
             seq.append(env.reset()[0])
         runs.append(seq)
     assert_same(runs[0], runs[1])
-    # the unseeded resets start new episodes (new layouts), not the seeded one again
-    assert not np.array_equal(runs[0][0], runs[0][1]) and not np.array_equal(runs[0][1], runs[0][2])
+    if a.unwrapped.layout == "episode":  # the unseeded resets start new episodes on new layouts
+        assert not np.array_equal(runs[0][0], runs[0][1]) and not np.array_equal(runs[0][1], runs[0][2])
+    else:  # a fixed layout (Meta-World's hidden goal): every episode starts on the seeded layout again
+        assert_same([runs[0][0]] * 3, runs[0])
 
 
 # --- episodes ----------------------------------------------------------------------------------------------------

@@ -22,16 +22,16 @@ def load_example(name: str):
 
 
 def write_rows(path: Path, rows: list[dict]) -> None:
-    cols = ("task", "camera", "mode", "algo", "seed", "step", "success_rate", "goal_obs")
+    cols = ("task", "camera", "mode", "algo", "seed", "step", "success_rate", "goal_obs", "layout")
     with path.open("w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=cols)
         writer.writeheader()
         writer.writerows(rows)
 
 
-def row(algo: str, step: int, success: float) -> dict:
+def row(algo: str, step: int, success: float, layout: str = "fixed") -> dict:
     return {"task": "reach", "camera": "default", "mode": "dense", "algo": algo, "seed": 0, "step": step,
-            "success_rate": success, "goal_obs": "hidden"}  # fmt: skip
+            "success_rate": success, "goal_obs": "hidden", "layout": layout}  # fmt: skip
 
 
 def test_merging_one_learners_run_keeps_anothers_rows_of_the_same_cell(tmp_path):
@@ -49,7 +49,25 @@ def test_merging_one_learners_run_keeps_anothers_rows_of_the_same_cell(tmp_path)
         kept = {(r["algo"], r["step"], r["success_rate"]) for r in csv.DictReader(f)}
     assert kept == {("sbx-sac", "0", "0.0"), ("sbx-sac", "5000", "0.3"), ("sb3-sac", "0", "0.1"),
                     ("sb3-sac", "5000", "0.4")}  # fmt: skip
-    assert rl.finished_in_results(args) == {("reach", "default", "dense", "0")}  # SB3's own rows reach the budget
+    # both learners' rows reach the budget; the grid skips only its own learner's
+    assert rl.finished_in_results(args) == {("reach", "default", "dense", learner, "0", "fixed") for learner in
+                                            ("sbx-sac", "sb3-sac")}  # fmt: skip
+    assert rl.result_key(args, run) == ("reach", "default", "dense", "sb3-sac", "0", "fixed")
+    assert folder.name.endswith("-s0-fixed")  # named apart from earlier per-episode-layout runs
+
+
+def test_a_run_on_another_layout_is_not_taken_for_finished(tmp_path):
+    # rows of the same cell measured on per-episode layouts (earlier sessions) are another experiment
+    rl = load_example("rl_comparison")
+    results = tmp_path / "results.csv"
+    write_rows(results, [row("sbx-sac", 0, 0.0, "episode"), row("sbx-sac", 5000, 0.3, "episode")])
+    args = rl.parse_args(["--tasks", "reach", "--modes", "dense", "--seeds", "0", "--steps", "5000",
+                          "--out", str(tmp_path / "runs"), "--results", str(results)])  # fmt: skip
+    run = rl.Run("reach", None, "dense", 0)
+    assert rl.result_key(args, run) not in rl.finished_in_results(args)
+    visible = rl.parse_args(["--goal-observation", "visible", "--steps", "5000", "--results", str(results)])
+    assert rl.result_key(visible, run) in rl.finished_in_results(visible)  # goal visible: per-episode layouts
+    assert rl.Run("panda-reach", None, "dense", 0).layout("hidden") == "episode"  # Panda keeps Panda-Gym's goals
 
 
 def test_plot_reads_one_learner_and_refuses_a_mix(tmp_path):
@@ -62,3 +80,6 @@ def test_plot_reads_one_learner_and_refuses_a_mix(tmp_path):
     assert plot.read(results, "sb3-sac")[("reach", "default")]["dense"][0] == {5000: 0.4}
     with pytest.raises(SystemExit, match="no rows"):
         plot.read(results, "td3")
+    write_rows(results, [row("sbx-sac", 5000, 0.3, "fixed"), row("sbx-sac", 5000, 0.0, "episode")])
+    with pytest.raises(SystemExit, match="mixes task layouts"):
+        plot.read(results)

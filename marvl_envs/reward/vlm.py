@@ -36,6 +36,7 @@ class FrameSetup:
     image_size: tuple[int, int]
     render_quality: str
     pybullet_renderer: str = "tiny"  # PyBullet's renderer: EGL is another picture
+    layout: str = "episode"  # "episode" | "fixed" | "fixed:<seed>": the layouts the frames show
 
 
 class VlmReward:
@@ -112,6 +113,8 @@ class VlmReward:
         }
         if frames.pybullet_renderer != "tiny":  # keyed only when not Tiny, so files made before the choice stay valid
             params["pybullet_renderer"] = frames.pybullet_renderer
+        if frames.layout != "episode":  # keyed only when fixed: files made with per-episode layouts stay valid
+            params["layout"] = frames.layout
         weights = self.encoder.weights_id
         if weights is not None:  # keyed only where the spec does not name the weights (files stay valid otherwise)
             params["weights"] = _digest([weights])
