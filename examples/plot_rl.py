@@ -72,7 +72,9 @@ def main() -> None:
     parser.add_argument("--results", type=Path, default=ROOT / "docs" / "rl" / "results.csv")
     parser.add_argument("--out", type=Path, default=ROOT / "docs" / "rl" / "success.png")
     parser.add_argument("--steps", type=int, default=100_000, help="the budget a finished run reaches")
-    parser.add_argument("--title", default="sbx SAC (paper settings), backbone mini, Meta-World goal hidden (one layout per seed)")
+    parser.add_argument(
+        "--title", default="sbx SAC (paper settings), backbone mini, Meta-World goal hidden (one layout per seed)"
+    )
     parser.add_argument("--algo", help="plot this learner's rows (the algo column, e.g. sbx-sac) if several")
     args = parser.parse_args()
     if not args.results.exists():

@@ -131,7 +131,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
     results = evaluate_on_cameras(
         args.model, args.env_id, episodes=args.episodes, seed=args.seed, reward=args.reward,
-        backbone=args.backbone, out_dir=args.out,
+        backbone=args.backbone, out_dir=args.out, layout_seed=args.layout_seed,
     )  # fmt: skip
     print(format_table(results))
     print(f"wrote {args.out / 'camera_eval.json'} and {args.out / 'camera_eval.png'}")
@@ -304,6 +304,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--reward", default="marvl", help="reward mode whose r_vlm is reported per camera")
     p.add_argument("--backbone", help="encoder spec (default $MARVL_BACKBONE or the paper's CLIP)")
     p.add_argument("--out", type=Path, default=Path("marvl-evaluate"))
+    p.add_argument(
+        "--layout-seed", type=int,
+        help="the layout the policy trained on, on a fixed layout (Meta-World's hidden goal; examples/train.py "
+        "uses its --seed); without it each episode's seed draws its own layout",
+    )  # fmt: skip
     p.set_defaults(func=cmd_evaluate)
 
     p = sub.add_parser("eval-reward", help="reward fidelity of every reward mode for a backbone (JSON + figures)")

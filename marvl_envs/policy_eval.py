@@ -40,7 +40,11 @@ def evaluate_on_cameras(
     reward: str = "marvl",
     backbone: str | None = None,
     out_dir: Path | None = None,
+    layout_seed: int | None = None,
 ) -> dict[str, dict[str, float]]:
+    """Success of a trained policy on every camera of its task. ``layout_seed``: on a fixed layout (a hidden
+    Meta-World goal) the layout the policy trained on, so every camera shows that task; None: each
+    episode's seed draws its own layout."""
     import gymnasium as gym
 
     task, _ = catalog.id_target(env_id)
@@ -50,6 +54,8 @@ def evaluate_on_cameras(
     cameras = reg.task_cameras(task)
     for camera in tqdm(cameras, desc="cameras"):
         kwargs: dict[str, Any] = {"reward": reward}
+        if layout_seed is not None:
+            kwargs["layout_seed"] = layout_seed
         if reward not in ("sparse", "dense"):
             kwargs.update(backbone=backbone, calibration="auto")
         env = gym.make(catalog.env_id(task, camera), **kwargs)

@@ -109,3 +109,26 @@ def test_calibration_is_keyed_by_the_layout():
     assert keys["fixed7"]["layout"] == "fixed:7" and keys["fixed8"]["layout"] == "fixed:8"
     assert keys["fixed"]["layout"] == "fixed"
     assert "layout" not in keys["episode"]  # files made before layouts existed (per-episode) stay valid
+
+
+def test_camera_evaluation_runs_the_policy_on_its_training_layout(tmp_path, monkeypatch):
+    # `marvl evaluate --layout-seed N`: every camera's episodes show the task the policy trained on
+    from stable_baselines3 import SAC
+
+    from marvl_envs.policy_eval import evaluate_on_cameras
+
+    env = gym.make(REACH, reward="sparse", layout_seed=3)
+    SAC("MlpPolicy", env, learning_starts=0, buffer_size=10, seed=0).save(tmp_path / "policy.zip")
+    env.close()
+    seen = []
+    original = gym.make
+
+    def recording_make(env_id, **kwargs):
+        made = original(env_id, **kwargs)
+        seen.append((env_id, made.unwrapped.layout, made.unwrapped.layout_seed))
+        return made
+
+    monkeypatch.setattr(gym, "make", recording_make)
+    results = evaluate_on_cameras(tmp_path / "policy.zip", REACH, episodes=1, reward="sparse", layout_seed=3)
+    assert len(seen) == len(results) and all((layout, seed) == ("fixed", 3) for _, layout, seed in seen)
+    assert all(0.0 <= r["success_rate"] <= 1.0 for r in results.values())
