@@ -10,7 +10,10 @@ Facts about metaworld 3.1.1 this adapter exists to handle:
 - Its reset observation is computed before ``mj_forward``, so it shows the previous layout.
 - The goal is hidden (zeros) by default. The backend runs goal-observable (its scripted experts read
   the goal from obs[-3:]); ``goal_observation="hidden"`` zeroes those three entries in what the agent
-  sees, as Meta-World's hidden-goal benchmark (and the paper's FuRL protocol) does.
+  sees, as Meta-World's hidden-goal benchmark (and the paper's FuRL protocol) does. Every reset draws the
+  layout from its seed; a fixed layout (the env's default with a hidden goal) is the env resetting with
+  the same seed every episode (``MarvlEnv(layout=...)``), so this adapter keeps Meta-World's task vector
+  unfrozen.
 """
 
 from __future__ import annotations
