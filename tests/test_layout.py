@@ -132,3 +132,16 @@ def test_camera_evaluation_runs_the_policy_on_its_training_layout(tmp_path, monk
     results = evaluate_on_cameras(tmp_path / "policy.zip", REACH, episodes=1, reward="sparse", layout_seed=3)
     assert len(seen) == len(results) and all((layout, seed) == ("fixed", 3) for _, layout, seed in seen)
     assert all(0.0 <= r["success_rate"] <= 1.0 for r in results.values())
+
+
+def test_sub_envs_keep_their_own_fixed_layouts_unless_layout_seed_is_given():
+    from marvl_envs.sb3 import make_sb3_vec_env
+
+    for options, shared in (({}, False), ({"layout_seed": 4}, True)):
+        venv = make_sb3_vec_env(REACH, n_envs=2, seed=0, reward="sparse", **options)
+        try:
+            venv.reset()
+            first, second = (goal_of(env) for env in venv.envs)
+            assert np.array_equal(first, second) == shared
+        finally:
+            venv.close()
