@@ -75,6 +75,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--results", type=Path, default=ROOT / "docs" / "rl" / "results.csv")
     p.add_argument("--git-commit", action="store_true", help="commit --results after every finished run")
     p.add_argument("--dry-run", action="store_true", help="print the grid and exit")
+    p.add_argument(
+        "--merge-only", action="store_true",
+        help="rewrite --results from the run folders (runs in progress included, up to their last evaluation) and exit",
+    )  # fmt: skip
     return p.parse_args(argv)
 
 
@@ -209,6 +213,9 @@ def main(argv: list[str] | None = None) -> None:
     finished = finished_in_results(args)
     todo = [r for r in runs if not (run_dir(args, r) / "done.json").exists() and result_key(args, r) not in finished]
     print(f"{len(runs)} runs in the grid, {len(runs) - len(todo)} done, {len(todo)} to go", flush=True)
+    if args.merge_only:  # e.g. to commit a session's partial curves while the grid runs on
+        print(f"{args.results} has {merge_results(args, runs)} rows", flush=True)
+        return
     if args.dry_run:
         for r in todo:
             print(" ", r.env_id, r.mode, f"seed {r.seed}")

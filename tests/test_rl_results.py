@@ -83,3 +83,18 @@ def test_plot_reads_one_learner_and_refuses_a_mix(tmp_path):
     write_rows(results, [row("sbx-sac", 5000, 0.3, "fixed"), row("sbx-sac", 5000, 0.0, "episode")])
     with pytest.raises(SystemExit, match="mixes task layouts"):
         plot.read(results)
+
+
+def test_merge_only_writes_the_rows_of_runs_in_progress(tmp_path):
+    rl = load_example("rl_comparison")
+    results, out = tmp_path / "results.csv", tmp_path / "runs"
+    argv = ["--tasks", "reach", "--modes", "marvl", "--seeds", "0", "--out", str(out), "--results", str(results)]
+    folder = rl.run_dir(rl.parse_args(argv), rl.Run("reach", None, "marvl", 0))
+    folder.mkdir(parents=True)
+    (folder / "evals.csv").write_text("step,success_rate\n0,0.0\n5000,1.0\n")  # no done.json: in progress
+    rl.main([*argv, "--merge-only"])  # starts no run
+    with results.open() as f:
+        rows = list(csv.DictReader(f))
+    got = [(r["step"], r["success_rate"], r["layout"]) for r in rows]
+    assert got == [("0", "0.0", "fixed"), ("5000", "1.0", "fixed")]
+    assert not (folder / "train.log").exists()
