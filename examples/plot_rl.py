@@ -103,7 +103,8 @@ def main() -> None:
                          f" | {to_half} |")  # fmt: skip
         ax.set_title(label(*key), fontsize=9)
         ax.set_xlabel("env steps")
-        ax.set_ylabel("success rate (10 eval episodes)")
+        # 1 evaluation episode on a fixed layout (every episode is the same), 10 on per-episode layouts
+        ax.set_ylabel("success rate (deterministic policy)")
         ax.set_ylim(-0.03, 1.03)
         ax.legend(fontsize=7, title="mode (seeds)", title_fontsize=7)
     for ax in list(axes.flat)[len(panels) :]:
