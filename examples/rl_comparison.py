@@ -157,13 +157,13 @@ def merge_results(args: argparse.Namespace, runs: list[Run]) -> int:
         path = run_dir(args, run) / "evals.csv"
         if not path.exists():
             continue
+        cell = {"task": run.task, "camera": run.camera or "default", "mode": run.mode,
+                "algo": f"{args.lib}-{args.algo}", "seed": run.seed,
+                "goal_obs": args.goal_observation if is_metaworld(run.task) else "visible",
+                "layout": run.layout(args.goal_observation)}  # fmt: skip
         with path.open() as f:
-            for r in csv.DictReader(f):
-                rows.append({"task": run.task, "camera": run.camera or "default", "mode": run.mode,
-                             "algo": f"{args.lib}-{args.algo}", "seed": run.seed, "step": int(r["step"]),
-                             "success_rate": float(r["success_rate"]),
-                             "goal_obs": args.goal_observation if is_metaworld(run.task) else "visible",
-                             "layout": run.layout(args.goal_observation)})  # fmt: skip
+            evals = list(csv.DictReader(f))
+        rows += [{**cell, "step": int(e["step"]), "success_rate": float(e["success_rate"])} for e in evals]
     old = []
     if args.results.exists():  # keep rows of runs outside this invocation's grid (other learners' included)
         ours = {row_key(r) for r in rows}

@@ -253,9 +253,7 @@ class MarvlEnv(gym.Env):
         if goal_observation is not None and goal_observation not in GOAL_OBSERVATIONS:
             raise unknown_choice("goal_observation", goal_observation, GOAL_OBSERVATIONS)
         self.goal_observation = goal_observation
-        # the backend's default goal observation is the first it offers (Meta-World: hidden)
-        effective_goal = goal_observation or backend(suite.backend).goal_observations[0]
-        self.layout = resolve_layout(effective_goal, layout, layout_seed)
+        self.layout = _backend_layout(suite.backend, goal_observation, layout, layout_seed)
         self.layout_seed = None if layout_seed is None else int(layout_seed)
         self._fixed_episode_seed: int | None = None  # a fixed layout's backend seed once drawn
         self.pybullet_renderer = pybullet_renderer
@@ -476,8 +474,13 @@ def layout_for(env_id: str, goal_observation: str | None = None, layout: str | N
         raise unknown_choice("env id", env_id, catalog.env_ids(), "see marvl_envs.ENV_IDS or `marvl list`")
     task, _ = catalog.id_target(env_id)
     reg = catalog.registry()
-    goal = goal_observation or backend(reg.suites[reg.tasks[task].suite].backend).goal_observations[0]
-    return resolve_layout(goal, layout, None)
+    return _backend_layout(reg.suites[reg.tasks[task].suite].backend, goal_observation, layout, None)
+
+
+def _backend_layout(backend_name: str, goal_observation: str | None, layout: str | None, layout_seed: Any) -> str:
+    """:func:`resolve_layout` with an unset goal observation read as the backend's default (the first it
+    offers: Meta-World hidden, the others visible), for MarvlEnv and :func:`layout_for` alike."""
+    return resolve_layout(goal_observation or backend(backend_name).goal_observations[0], layout, layout_seed)
 
 
 def make_options() -> tuple[str, ...]:

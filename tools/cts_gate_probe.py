@@ -52,11 +52,8 @@ def _late_gain(gate: np.ndarray) -> float:
 
 def probe_task(task: str, encoder: Any, args: argparse.Namespace, bar: tqdm) -> dict[str, Any]:
     reg = catalog.registry()
-    probe = MarvlEnv(task, reward="sparse")  # no encoder: the suite's frame size
-    suite_size = probe.image_size
-    probe.close()
     # the frames an RL env with this backbone renders (image_size="auto"), so theta is the one it calibrates
-    frame_size = resolve_image_size(None, suite_size, encoder)
+    frame_size = resolve_image_size(None, reg.suites[reg.tasks[task].suite].image_size, encoder)
     env = MarvlEnv(task, reward="sparse", image_size=frame_size)
     try:
         spec = env.task_spec
