@@ -26,12 +26,14 @@ from pathlib import Path
 from typing import Any
 
 import marvl_envs
+from marvl_envs.specs import RENDER_QUALITIES
 from marvl_envs.threads import THREAD_VARS
 
 ROOT = Path(__file__).resolve().parent.parent
 PAPER_TASKS = ("reach", "button-press-topdown", "window-close", "panda-reach")
 DEFAULT_MODES = ("sparse", "marvl", "dense")
 UNGATED = ("sparse", "dense", "clip", "vlmrm", "tdp", "marvl-no-cts")  # modes with no CTS threshold to calibrate
+FRAMELESS = ("sparse", "dense")  # modes that render nothing (the simulator's own reward)
 # outside the work tree, which a new session lays anew; checkpoints and logs live here, results in git
 DEFAULT_RUNS = Path(os.environ.get("MARVL_CACHE", Path.home() / ".cache" / "marvl_envs")).expanduser() / "rl-runs"
 COLUMNS = ("task", "camera", "mode", "algo", "seed", "step", "success_rate", "goal_obs", "layout")
@@ -70,6 +72,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--algo", default="sac")
     p.add_argument("--backbone", default="mini")
     p.add_argument("--goal-observation", default="hidden", choices=("hidden", "visible"))
+    p.add_argument(
+        "--render-quality", default="decimated", choices=RENDER_QUALITIES,
+        help="render_quality of the Meta-World runs that score frames (default decimated: ~1.4x faster marvl "
+        "runs, reward fidelity alike; README 'Render quality'); Panda renders with PyBullet's Tiny",
+    )  # fmt: skip
     p.add_argument("--parallel", type=int, default=2, help="runs at a time (one core each)")
     p.add_argument("--out", type=Path, default=DEFAULT_RUNS, help=f"run folders (default {DEFAULT_RUNS})")
     p.add_argument("--results", type=Path, default=ROOT / "docs" / "rl" / "results.csv")
@@ -102,9 +109,17 @@ def is_metaworld(task: str) -> bool:
     return not task.startswith("panda-")
 
 
+def render_quality(args: argparse.Namespace, run: Run) -> str | None:
+    """The render_quality a run's frames use: MuJoCo's option, for the modes that render."""
+    return args.render_quality if is_metaworld(run.task) and run.mode not in FRAMELESS else None
+
+
 def run_dir(args: argparse.Namespace, run: Run) -> Path:
-    # fixed-layout runs are named apart from the per-episode-layout runs of earlier sessions (not resumed)
+    # fixed-layout runs are named apart from the per-episode-layout runs of earlier sessions (not resumed),
+    # and a run is never resumed from a checkpoint that scored other frames
     tag = "-fixed" if run.layout(args.goal_observation) == "fixed" else ""
+    quality = render_quality(args, run)
+    tag += f"-{quality}" if quality else ""
     return args.out / f"{run.env_id}-{args.lib}-{args.algo}-{run.mode}-{args.backbone}-s{run.seed}{tag}"
 
 
@@ -118,26 +133,38 @@ def train_command(args: argparse.Namespace, run: Run) -> list[str]:
         cmd += ["--eval-episodes", str(args.eval_episodes)]
     if is_metaworld(run.task):
         cmd += ["--goal-observation", args.goal_observation]
+    if render_quality(args, run):
+        cmd += ["--render-quality", str(render_quality(args, run))]
     return cmd
 
 
-def calibrate(args: argparse.Namespace, run: Run) -> None:
-    """``marvl calibrate`` once per (id, mode) for gated modes, and per seed on a fixed layout (train.py sets
-    ``layout_seed`` to the run seed); its file is what ``calibration="auto"`` finds."""
+def calibration_command(args: argparse.Namespace, run: Run) -> tuple[Path, list[str]] | None:
+    """``marvl calibrate`` for a gated mode (None for the others): once per (id, mode), and per seed on a
+    fixed layout (train.py sets ``layout_seed`` to the run seed), with the run's render quality, so its file
+    is the one ``calibration="auto"`` finds; with the marker file that says it ran."""
     if run.mode in UNGATED:
-        return
+        return None
     fixed = run.layout(args.goal_observation) == "fixed"
-    tag = f"-layout{run.seed}" if fixed else ""
+    quality = render_quality(args, run)
+    tag = (f"-layout{run.seed}" if fixed else "") + (f"-{quality}" if quality else "")
     marker = args.out / "calibrated" / f"{run.env_id}-{run.mode}-{args.backbone}-{args.calibration_steps}{tag}.done"
-    if marker.exists():
-        return
-    marker.parent.mkdir(parents=True, exist_ok=True)
     cmd = [sys.executable, "-m", "marvl_envs.cli", "calibrate", run.env_id, "--backbone", args.backbone,
            "--reward", run.mode, "--steps", str(args.calibration_steps)]  # fmt: skip
     if is_metaworld(run.task):
         cmd += ["--option", f"goal_observation={args.goal_observation}"]
     if fixed:
         cmd += ["--option", f"layout_seed={run.seed}"]
+    if quality:  # calibration files are keyed by render quality
+        cmd += ["--option", f"render_quality={quality}"]
+    return marker, cmd
+
+
+def calibrate(args: argparse.Namespace, run: Run) -> None:
+    planned = calibration_command(args, run)
+    if planned is None or planned[0].exists():
+        return
+    marker, cmd = planned
+    marker.parent.mkdir(parents=True, exist_ok=True)
     print("calibrating:", " ".join(cmd[2:]), flush=True)
     with (marker.parent / "calibrate.log").open("ab") as log:
         subprocess.run(cmd, check=True, env=one_thread_env(), cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)

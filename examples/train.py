@@ -33,6 +33,7 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # runnable from a source checkout
 
+from marvl_envs.specs import RENDER_QUALITIES
 from marvl_envs.threads import limit_threads
 
 # the paper's SAC settings (Appendix B, Table "Hyperparameters for MARVL and Baselines")
@@ -56,6 +57,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--calibration", default="auto", help="calibration file, 'auto', or 'online'")
     parser.add_argument("--goal-observation", choices=("hidden", "visible"), help="Meta-World (default: hidden)")
     parser.add_argument("--image-size", type=int, help="square frame side (default: the encoder's input size)")
+    parser.add_argument(
+        "--render-quality", choices=RENDER_QUALITIES, help="the env's render_quality (MuJoCo; default: the suite's)"
+    )
     parser.add_argument("--eval-every", type=int, default=5000)
     parser.add_argument(
         "--eval-episodes", type=int, help="episodes per evaluation (default: 1 on a fixed layout, else 10)"
@@ -129,6 +133,8 @@ def env_options(args: argparse.Namespace) -> dict[str, Any]:
         options["image_size"] = (args.image_size, args.image_size)
     if args.reward not in ("sparse", "dense"):
         options.update(backbone=args.backbone, calibration=None if args.calibration == "online" else args.calibration)
+        if args.render_quality:  # frames only exist in the modes that score them
+            options["render_quality"] = args.render_quality
     return options
 
 

@@ -98,3 +98,39 @@ def test_merge_only_writes_the_rows_of_runs_in_progress(tmp_path):
     got = [(r["step"], r["success_rate"], r["layout"]) for r in rows]
     assert got == [("0", "0.0", "fixed"), ("5000", "1.0", "fixed")]
     assert not (folder / "train.log").exists()
+
+
+def test_frames_of_the_grids_metaworld_vlm_runs_use_the_render_quality_in_training_and_calibration(tmp_path):
+    drv = load_example("rl_comparison")
+    args = drv.parse_args(["--out", str(tmp_path), "--render-quality", "decimated"])
+    marvl, sparse, panda = (
+        drv.Run("reach", None, "marvl", 1),
+        drv.Run("reach", None, "sparse", 1),
+        drv.Run("panda-reach", None, "marvl", 1),
+    )
+
+    def option(cmd: list[str], flag: str) -> str | None:
+        return cmd[cmd.index(flag) + 1] if flag in cmd else None
+
+    assert option(drv.train_command(args, marvl), "--render-quality") == "decimated"
+    marker, calibrate = drv.calibration_command(args, marvl)
+    assert "render_quality=decimated" in calibrate and "layout_seed=1" in calibrate
+    assert "decimated" in marker.name and drv.run_dir(args, marvl).name.endswith("-fixed-decimated")
+    # sparse renders nothing; PyBullet has no MuJoCo render quality: neither gets the option
+    assert option(drv.train_command(args, sparse), "--render-quality") is None
+    assert drv.calibration_command(args, sparse) is None
+    assert option(drv.train_command(args, panda), "--render-quality") is None
+    assert "render_quality" not in " ".join(drv.calibration_command(args, panda)[1])
+    # another quality is another run folder and another calibration: a checkpoint never mixes the two
+    fast = drv.parse_args(["--out", str(tmp_path), "--render-quality", "fast"])
+    assert drv.run_dir(fast, marvl) != drv.run_dir(args, marvl)
+    assert drv.calibration_command(fast, marvl)[0] != marker
+
+
+def test_train_passes_the_render_quality_only_to_modes_that_render():
+    train = load_example("train")
+    args = train.parse_args(["--env", "MARVL-reach-v0", "--reward", "marvl", "--render-quality", "decimated"])
+    args.fixed_layout = True
+    assert train.env_options(args)["render_quality"] == "decimated"
+    args.reward = "dense"
+    assert "render_quality" not in train.env_options(args)
