@@ -44,19 +44,27 @@ class EpisodeGoals:
         self.task, self.camera, self._make_scratch = task, camera, make_scratch
         self._scratch: SimAdapter | None = None
         self._fallback: GoalFrames | None = None
+        # a fixed layout resets from the same seed every episode: its goals are rolled out once, not per reset
+        self._last: tuple[int, tuple[GoalFrames, bool]] | None = None
+        self.rollouts = 0  # oracle rollouts so far (the scratch simulator's cost)
 
     def for_episode(self, episode_seed: int) -> tuple[GoalFrames, bool]:
         """(goal frames, whether they were rendered for this episode: False when the fallback was used)."""
+        if self._last is not None and self._last[0] == episode_seed:
+            return self._last[1]  # the same initial state, so the same (deterministic) rollout
         if self._scratch is None:
             self._scratch = self._make_scratch()
+        self.rollouts += 1
         try:
-            return oracle_goal_frames(self._scratch, self.task, episode_seed, [self.camera])[self.camera.name], True
+            goals = oracle_goal_frames(self._scratch, self.task, episode_seed, [self.camera])[self.camera.name], True
         except GoalError:
             # the scripted expert fails on a few seeds of a few tasks: fall back to the shipped images
             # (info["episode_goals_reached"] then says 0) rather than train on a missing goal
             if self._fallback is None:
                 self._fallback = load_fixed_goals(self.task, self.camera)
-            return self._fallback, False
+            goals = self._fallback, False
+        self._last = (episode_seed, goals)
+        return goals
 
     def close(self) -> None:
         if self._scratch is not None:

@@ -469,6 +469,10 @@ def test_episode_goals_follow_the_episode():
         assert not np.allclose(goals[0], goals[1], atol=1e-4), "different layouts give different goal images"
         _, info = env.reset(seed=0)
         assert np.array_equal(model.pipeline.emb.goals, goals[0])  # reproducible from the seed
+        rollouts = model.goals.rollouts
+        assert rollouts == 3
+        env.reset()  # a fixed layout (the hidden goal's default) keeps its layout: no new oracle rollout
+        assert model.goals.rollouts == rollouts and np.array_equal(model.pipeline.emb.goals, goals[0])
         # the stage-0 goal is this episode's own oracle frame: replay the oracle on the env's simulator
         sim, until = base.sim, base.task_spec.stages[0].until
         oracle = sim.make_oracle()
@@ -485,6 +489,18 @@ def test_episode_goals_follow_the_episode():
             assert not np.allclose(fixed.unwrapped.reward_model.pipeline.emb.goals, goals[0], atol=1e-4)
         finally:
             fixed.close()
+    finally:
+        env.close()
+
+
+def test_episode_goals_of_a_per_episode_layout_are_rolled_out_at_every_reset():
+    env = gym.make(MW_ID, backbone=TINY, goal_mode="episode", layout="episode")
+    try:
+        model = env.unwrapped.reward_model
+        env.reset(seed=0)
+        first = model.pipeline.emb.goals.copy()
+        env.reset()  # a new layout: new goals
+        assert model.goals.rollouts == 2 and not np.allclose(model.pipeline.emb.goals, first, atol=1e-4)
     finally:
         env.close()
 

@@ -66,7 +66,8 @@ class VlmReward:
         embedded = encoder.encode_texts([*self.texts, task.baseline])
         self.text_emb, self.baseline_emb = embedded[:-1], embedded[-1]
         self.episode_goals_reached = self.n_stages
-        # fixed goals are encoded once here; episode goals at every reset (zeros until the first)
+        # fixed goals are encoded once here; episode goals at a reset that brings new ones (zeros until the first)
+        self._episode_goal_frames: GoalFrames | None = None
         goal_emb = self._encode_goals(goals.frames) if goals.frames is not None else np.zeros_like(self.text_emb)
         if calibration == "auto":
             calibration = find_calibration(self.calibration_key())
@@ -127,7 +128,9 @@ class VlmReward:
         if self.goal_mode == "episode":
             frames, rendered = self.goals.for_episode(episode_seed)
             self.episode_goals_reached = self.n_stages if rendered else 0
-            self.pipeline.emb = self._stage_embeddings(self._encode_goals(frames))
+            if frames is not self._episode_goal_frames:  # the same goals as last episode keep their embeddings
+                self.pipeline.emb = self._stage_embeddings(self._encode_goals(frames))
+                self._episode_goal_frames = frames
         self.pipeline.reset(self.encode([first_frame])[0])
         return {
             "stage": 0,
