@@ -67,7 +67,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--eval-every", type=int, default=5000)
     p.add_argument("--eval-episodes", type=int, help="default: train.py's (1 on a fixed layout, else 10)")
     p.add_argument("--learning-starts", type=int, default=2000, help="random warm-up steps (paper: 10k of 1M)")
-    p.add_argument("--calibration-steps", type=int, default=5000, help="random-action steps for marvl calibrate")
+    p.add_argument(
+        "--calibration-steps",
+        type=int,
+        default=10_000,
+        help="random-action steps for marvl calibrate (the paper's 10k)",
+    )
     p.add_argument("--lib", default="sbx")
     p.add_argument("--algo", default="sac")
     p.add_argument("--backbone", default="mini")
