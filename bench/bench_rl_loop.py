@@ -38,7 +38,7 @@ CONFIGS = {
     "sbx-auto-1t": {"lib": "sbx", "image_size": None, "threads": 1},
     "sbx-decimated-1t": {"lib": "sbx", "image_size": None, "threads": 1, "render_quality": "decimated"},
 }
-MUJOCO_ONLY = {"render_quality"}  # options PyBullet's renderer does not have
+MUJOCO_ONLY = {"render_quality"}  # options only backends with MuJoCo render qualities have (the table says which)
 WARMUP = 300  # random steps before updates start (the replay buffer needs a batch of 256)
 
 
@@ -122,6 +122,10 @@ def main() -> None:
     if args.one:
         print("RESULT " + json.dumps(one(args.one[0], args.one[1], args.steps, int(args.one[2]))), flush=True)
         return
+    import marvl_envs  # noqa: F401  (registers the ids; torch-free: the timed children import the rest)
+    from marvl_envs import catalog
+    from marvl_envs.sim import backend
+
     load = os.getloadavg()[0]
     print(f"machine: {platform.machine()}, {os.cpu_count()} CPUs; load average at start {load:.1f}")
     results = []
@@ -129,7 +133,7 @@ def main() -> None:
     for env_id in args.envs:
         for config, copies in runs:
             label = config if copies == 1 else f"{config} x2"
-            if env_id.startswith("MARVL-panda-") and MUJOCO_ONLY & set(CONFIGS[config]):
+            if MUJOCO_ONLY & set(CONFIGS[config]) and not backend(catalog.id_backend(env_id)).render_qualities:
                 print(f"{env_id:22s} {label:20s} skipped (a MuJoCo-only option)", flush=True)
                 continue
             # stderr (progress bars, warnings) goes to files: a full pipe would stall the run not yet read

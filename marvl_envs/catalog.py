@@ -122,3 +122,10 @@ def env_ids() -> tuple[str, ...]:
 
 def id_target(env_id: str) -> tuple[str, str | None]:
     return _env_ids[env_id]
+
+
+def id_backend(env_id: str) -> str:
+    """The backend name an env id's task runs on (the registry's; nothing is built)."""
+    task, _ = id_target(env_id)
+    reg = registry()
+    return reg.suites[reg.tasks[task].suite].backend

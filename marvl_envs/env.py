@@ -209,6 +209,7 @@ class MarvlEnv(gym.Env):
         quality = render_quality or suite.render_quality
         if quality not in RENDER_QUALITIES:
             raise unknown_choice("render_quality", quality, RENDER_QUALITIES)
+        backend(suite.backend).check_render_quality(render_quality)
         if invalid_action not in INVALID_ACTION_POLICIES:
             raise unknown_choice("invalid_action", invalid_action, INVALID_ACTION_POLICIES)
         if goal_mode is not None and goal_mode not in GOAL_MODES:
@@ -472,9 +473,7 @@ def layout_for(env_id: str, goal_observation: str | None = None, layout: str | N
     """
     if env_id not in catalog.env_ids():
         raise unknown_choice("env id", env_id, catalog.env_ids(), "see marvl_envs.ENV_IDS or `marvl list`")
-    task, _ = catalog.id_target(env_id)
-    reg = catalog.registry()
-    return _backend_layout(reg.suites[reg.tasks[task].suite].backend, goal_observation, layout, None)
+    return _backend_layout(catalog.id_backend(env_id), goal_observation, layout, None)
 
 
 def _backend_layout(backend_name: str, goal_observation: str | None, layout: str | None, layout_seed: Any) -> str:

@@ -125,6 +125,13 @@ def test_unknown_renderer_is_a_clear_error(tmp_path):
         load_file(path)
 
 
+def test_render_quality_on_panda_is_refused_not_ignored():
+    # PyBullet draws no MuJoCo meshes: a decimated (or any) render_quality would silently change nothing
+    with pytest.raises(MarvlError, match=r"render_quality='decimated' is MuJoCo's option.*pybullet_renderer"):
+        gym.make("MARVL-panda-reach-v0", reward="sparse", render_quality="decimated")
+    gym.make("MARVL-panda-reach-v0", reward="sparse").close()  # unset: fine
+
+
 @pytest.mark.parametrize("renderer", ["tiny", "egl"])
 def test_making_and_closing_a_panda_env_prints_nothing(capfd, renderer):
     capfd.readouterr()

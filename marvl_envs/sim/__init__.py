@@ -17,6 +17,7 @@ from types import MappingProxyType
 from typing import TYPE_CHECKING, Any
 
 from marvl_envs.errors import MarvlError, unknown_choice
+from marvl_envs.specs import RENDER_QUALITIES
 
 if TYPE_CHECKING:
     from marvl_envs.sim.base import SimAdapter
@@ -54,6 +55,7 @@ class Backend:
     goal_observations: tuple[str, ...] = ("visible",)  # first: the default
     goal_observation_hint: str = ""
     pybullet_renderers: tuple[str, ...] = ()  # () : the option does not apply
+    render_qualities: tuple[str, ...] = ()  # MuJoCo's render_quality settings; () : the option does not apply
     max_episode_steps: int | None = None  # the backend's own limit on an episode; None: none
 
     def check_options(self, options: SimOptions) -> None:
@@ -73,6 +75,17 @@ class Backend:
             raise MarvlError(
                 f"pybullet_renderer={options.pybullet_renderer!r} is for PyBullet backends (Panda); {self.label} "
                 "renders with its own renderer (see render_quality)"
+            )
+
+    def check_render_quality(self, render_quality: str | None) -> None:
+        """Refuse a render_quality the user passed to a backend that does not render with MuJoCo (it would be
+        ignored); None (unset) always passes."""
+        if render_quality is not None and not self.render_qualities:
+            other = f": choose its renderer with pybullet_renderer {list(self.pybullet_renderers)}"
+            raise MarvlError(
+                f"render_quality={render_quality!r} is MuJoCo's option; {self.label} does not have it"
+                + (other if self.pybullet_renderers else "")
+                + " (leave render_quality unset)"
             )
 
     def adapter_class(self) -> type[SimAdapter]:
@@ -221,6 +234,7 @@ _TABLE: dict[str, Backend] = {
         oracle="metaworld.policies (the benchmark's scripted policies)",
         observation_hint="its flat 39-d state only",
         goal_observations=("hidden", "visible"),
+        render_qualities=RENDER_QUALITIES,
         max_episode_steps=500,  # Meta-World's own max_path_length: it refuses to step further
     ),
     "panda": Backend(
@@ -257,6 +271,7 @@ _TABLE: dict[str, Backend] = {
             "Fetch's desired goal is part of its observation as Gymnasium-Robotics defines it "
             "(leave goal_observation unset, or 'visible')"
         ),
+        render_qualities=RENDER_QUALITIES,
     ),
     "kitchen": Backend(
         name="kitchen",
@@ -271,6 +286,7 @@ _TABLE: dict[str, Backend] = {
         oracle="marvl_envs.sim.kitchen (IK to each part, then its joints set to their goal values)",
         observations=("flat", "dict"),
         observation_hint="flat: the 59-d state; dict: observation/achieved_goal/desired_goal",
+        render_qualities=RENDER_QUALITIES,
     ),
 }
 
