@@ -10,13 +10,16 @@ interrupted one resumes from its last checkpoint (model + replay buffer, written
 Gated modes get their CTS threshold from ``marvl calibrate`` (random actions, ``--calibration-steps``)
 before their first run. After every finished run the evaluation rows of all runs of the grid are merged
 into ``--results`` (columns task, camera, mode, algo, seed, step, success_rate, goal_obs); with
-``--git-commit`` that file is committed, so a session that stops keeps what finished.
+``--git-commit`` that file is committed, so a session that stops keeps what finished; ``--finish-by`` starts
+only the runs that would finish before the session does.
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
+import datetime as dt
+import json
 import os
 import subprocess
 import sys
@@ -26,6 +29,7 @@ from pathlib import Path
 from typing import Any
 
 import marvl_envs
+from marvl_envs import catalog
 from marvl_envs.specs import RENDER_QUALITIES
 from marvl_envs.threads import THREAD_VARS
 
@@ -88,10 +92,57 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--git-commit", action="store_true", help="commit --results after every finished run")
     p.add_argument("--dry-run", action="store_true", help="print the grid and exit")
     p.add_argument(
+        "--finish-by", type=parse_deadline, metavar="HH:MM|ISO",
+        help="start no run that would not finish by then (a session's end: a machine's checkpoints go with it); "
+        "a run's time is estimated from the finished runs of its kind in --out (a kind with none yet starts)",
+    )  # fmt: skip
+    p.add_argument(
         "--merge-only", action="store_true",
         help="rewrite --results from the run folders (runs in progress included, up to their last evaluation) and exit",
     )  # fmt: skip
     return p.parse_args(argv)
+
+
+def parse_deadline(text: str) -> dt.datetime:
+    """``HH:MM`` (its next occurrence, local time) or an ISO date-time."""
+    try:
+        if len(text) <= 5 and ":" in text:
+            hour, minute = (int(x) for x in text.split(":"))
+            now = dt.datetime.now()
+            at = now.replace(hour=hour, minute=minute, second=0, microsecond=0)
+            return at if at > now else at + dt.timedelta(days=1)
+        return dt.datetime.fromisoformat(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected HH:MM or an ISO date-time (2026-12-19T00:05)") from None
+
+
+def kind(env_id: str, mode: str) -> tuple[str, bool]:
+    """What a run's speed depends on here: its backend and whether it renders and encodes every step."""
+    return catalog.id_backend(env_id), mode not in FRAMELESS
+
+
+def run_seconds(args: argparse.Namespace) -> dict[tuple[str, bool], float]:
+    """Per kind, the longest a finished run in ``args.out`` would take for ``args.steps`` (from its speed)."""
+    worst: dict[tuple[str, bool], float] = {}
+    for done in args.out.glob("*/done.json"):
+        try:
+            speed = float(json.loads(done.read_text())["steps_per_s_this_part"])
+            ran = json.loads((done.parent / "args.json").read_text())
+        except (OSError, ValueError, KeyError):
+            continue  # a run folder of another layout of this script: no estimate from it
+        if ran.get("env") in catalog.env_ids() and speed > 0:
+            key = kind(ran["env"], ran.get("reward", ""))
+            worst[key] = max(worst.get(key, 0.0), args.steps / speed)
+    return worst
+
+
+def fits(args: argparse.Namespace, run: Run, estimates: dict[tuple[str, bool], float]) -> bool:
+    if args.finish_by is None:
+        return True
+    seconds = estimates.get(kind(run.env_id, run.mode))
+    if seconds is None:
+        return True  # no run of its kind has finished here yet: nothing to go by
+    return dt.datetime.now() + dt.timedelta(seconds=seconds * 1.05) <= args.finish_by
 
 
 def split_task(text: str) -> tuple[str, str | None]:
@@ -257,7 +308,11 @@ def main(argv: list[str] | None = None) -> None:
     failed: list[Run] = []
     while todo or active:
         while todo and len(active) < args.parallel:
-            run = todo.pop(0)
+            estimates = run_seconds(args)
+            run = next((r for r in todo if fits(args, r, estimates)), None)
+            if run is None:
+                break
+            todo.remove(run)
             calibrate(args, run)
             folder = run_dir(args, run)
             folder.mkdir(parents=True, exist_ok=True)
@@ -265,6 +320,9 @@ def main(argv: list[str] | None = None) -> None:
             print(f"start {folder.name}", flush=True)
             active[run] = subprocess.Popen(train_command(args, run), stdout=log, stderr=subprocess.STDOUT,
                                            env=one_thread_env(), cwd=ROOT)  # fmt: skip
+        if not active:  # nothing runs and nothing left fits before --finish-by
+            print(f"{len(todo)} runs would not finish by {args.finish_by:%Y-%m-%d %H:%M}; left for later", flush=True)
+            break
         time.sleep(5)
         for run, proc in list(active.items()):
             if proc.poll() is None:

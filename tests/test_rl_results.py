@@ -1,9 +1,11 @@
-"""examples/rl_comparison.py and examples/plot_rl.py keep each learner's rows apart in one results file."""
+"""The RL driver and plot: results kept apart per learner and layout, the commands a run gets, --finish-by."""
 
 from __future__ import annotations
 
 import csv
+import datetime as dt
 import importlib.util
+import json
 import sys
 from pathlib import Path
 
@@ -134,3 +136,41 @@ def test_train_passes_the_render_quality_only_to_modes_that_render():
     assert train.env_options(args)["render_quality"] == "decimated"
     args.reward = "dense"
     assert "render_quality" not in train.env_options(args)
+
+
+def finished_run(out: Path, name: str, env: str, reward: str, steps_per_s: float) -> None:
+    """A run folder as train.py leaves a finished run (the two files the driver reads)."""
+    folder = out / name
+    folder.mkdir(parents=True)
+    (folder / "args.json").write_text(json.dumps({"env": env, "reward": reward, "steps": "100000"}))
+    (folder / "done.json").write_text(json.dumps({"steps": 100000, "steps_per_s_this_part": steps_per_s}))
+
+
+def test_finish_by_starts_only_runs_that_would_finish_in_time(tmp_path, capsys):
+    drv = load_example("rl_comparison")
+    finished_run(tmp_path, "a", "MARVL-reach-v0", "sparse", 100.0)  # 100k steps: 1,000 s
+    finished_run(tmp_path, "b", "MARVL-reach-v0", "dense", 50.0)  # the slower of the kind counts: 2,000 s
+    soon = (dt.datetime.now() + dt.timedelta(minutes=20)).isoformat(timespec="minutes")
+    args = drv.parse_args(["--out", str(tmp_path), "--finish-by", soon])
+    estimates = drv.run_seconds(args)
+    assert estimates == {("metaworld", False): 2000.0}
+    assert not drv.fits(args, drv.Run("reach", None, "sparse", 1), estimates)  # 33 min > 20
+    assert drv.fits(args, drv.Run("reach", None, "marvl", 1), estimates)  # renders: no estimate of its kind yet
+    assert drv.fits(args, drv.Run("panda-reach", None, "sparse", 1), estimates)  # another backend
+    later = drv.parse_args(
+        ["--out", str(tmp_path), "--finish-by", (dt.datetime.now() + dt.timedelta(hours=1)).isoformat()]
+    )
+    assert drv.fits(later, drv.Run("reach", None, "sparse", 1), estimates)
+    # main(): nothing that fits, so nothing starts, and it says so
+    results = tmp_path / "results.csv"
+    drv.main(["--out", str(tmp_path), "--results", str(results), "--tasks", "reach", "--modes", "sparse",
+              "--seeds", "1", "--finish-by", soon])  # fmt: skip
+    assert "1 runs would not finish by" in capsys.readouterr().out
+    assert not list(tmp_path.glob("*-s1-*")) and not results.exists()
+
+
+def test_finish_by_refuses_an_unreadable_time():
+    drv = load_example("rl_comparison")
+    with pytest.raises(SystemExit):
+        drv.parse_args(["--finish-by", "midnight"])
+    assert drv.parse_deadline("00:05") > dt.datetime.now()  # the next 00:05
