@@ -26,7 +26,7 @@ import numpy as np
 from gymnasium import spaces
 
 from marvl_envs.errors import unknown_choice
-from marvl_envs.sim import SimOptions
+from marvl_envs.sim import SimOptions, backend
 from marvl_envs.sim.base import SimAdapter
 from marvl_envs.sim.metaworld_signals import METAWORLD_SIGNALS, metaworld_signals
 from marvl_envs.sim.mujoco_frames import (  # noqa: F401  (RENDER_SETTINGS, free_camera: re-exported for tests)
@@ -54,7 +54,9 @@ class MetaWorldAdapter(SimAdapter):
     def build(
         cls, task: TaskSpec, suite: SuiteSpec, camera: CameraSpec, image_size: tuple[int, int], options: SimOptions
     ) -> MetaWorldAdapter:
-        return cls(task, suite, camera, image_size, options.render_quality, options.goal_observation or "hidden")
+        # unset: the backend table's default (its first goal observation), the one MarvlEnv's layout follows
+        goal = options.goal_observation or backend("metaworld").goal_observations[0]
+        return cls(task, suite, camera, image_size, options.render_quality, goal)
 
     def __init__(
         self,
