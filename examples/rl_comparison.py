@@ -162,11 +162,11 @@ def grid(args: argparse.Namespace) -> list[Run]:
 
 
 def is_metaworld(task: str) -> bool:
-    return not task.startswith("panda-")
+    return catalog.id_backend(marvl_envs.env_id(task)) == "metaworld"
 
 
 def render_quality(args: argparse.Namespace, run: Run) -> str | None:
-    """The render_quality a run's frames use: MuJoCo's option, for the modes that render."""
+    """The render_quality a run's frames use: MuJoCo's option (Meta-World's), for the modes that render."""
     return args.render_quality if is_metaworld(run.task) and run.mode not in FRAMELESS else None
 
 
