@@ -4,7 +4,8 @@
 
 One panel per task (and camera variant), one colour per reward mode: mean success rate over seeds with a
 95% bootstrap band over seeds. Prints a markdown table (also written next to the figure as table.md):
-final success (mean over seeds at the last step every seed reached), the first evaluation step where
+final success (mean over seeds at the last step every seed reached), the mean over the last 5 evaluations
+(one evaluation episode on a fixed layout makes a single point 0 or 1), the first evaluation step where
 the mean reaches 0.5, and how many seeds reached the budget.
 """
 
@@ -55,6 +56,24 @@ def common_curve(seeds: dict[int, dict[int, float]]) -> tuple[np.ndarray, np.nda
     return np.array(steps), np.array([[curve[t] for t in steps] for curve in seeds.values()])
 
 
+LATE_POINTS = 5  # "late success": the last 5 evaluations (25k steps at the grid's 5k), less 0/1 noise than one point
+
+
+def table_row(cell: str, mode: str, seeds: dict[int, dict[int, float]], budget: int) -> str | None:
+    """One markdown row: seeds (at the budget), final success, late success, steps to 50% (of the seed mean)."""
+    steps, values = common_curve(seeds)
+    if steps.size == 0:
+        return None
+    mean = values.mean(axis=0)
+    reached = sum(max(curve) >= budget for curve in seeds.values())
+    hit = steps[np.flatnonzero(mean >= 0.5)]
+    to_half = f"{int(hit[0]):,}" if hit.size else "not reached"
+    late = mean[-LATE_POINTS:]
+    late_text = f"{late.mean():.2f} ({int(steps[-len(late)]):,}-{int(steps[-1]):,})"
+    final = f"{mean[-1]:.2f} at {int(steps[-1]):,}"
+    return f"| {cell} | {mode} | {len(values)} ({reached}) | {final} | {late_text} | {to_half} |"
+
+
 def bootstrap_band(values: np.ndarray, n: int = 2000, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """95% bootstrap interval of the mean over seeds (rows), per column."""
     rng = np.random.default_rng(seed)
@@ -84,7 +103,10 @@ def main() -> None:
     cols = min(4, len(panels))
     rows_n = -(-len(panels) // cols)
     fig, axes = subplots(rows_n, cols, figsize=(4.2 * cols, 3.2 * rows_n), squeeze=False)
-    table = ["| task | mode | seeds (at budget) | final success | steps to 50% |", "|---|---|---|---|---|"]
+    table = [
+        f"| task | mode | seeds (at budget) | final success | last {LATE_POINTS} evaluations | steps to 50% |",
+        "|---|---|---|---|---|---|",
+    ]
     for ax, key in zip(axes.flat, panels, strict=False):
         by_mode = runs[key]
         for mode in sorted(by_mode, key=lambda m: (MODE_ORDER.index(m) if m in MODE_ORDER else 99, m)):
@@ -96,11 +118,8 @@ def main() -> None:
             colour = COLOURS.get(mode)
             ax.plot(steps, mean, color=colour, label=f"{mode} ({len(values)})")
             ax.fill_between(steps, lo, hi, color=colour, alpha=0.2)
-            reached = sum(max(curve) >= args.steps for curve in by_mode[mode].values())
-            hit = steps[np.flatnonzero(mean >= 0.5)]
-            to_half = f"{int(hit[0]):,}" if hit.size else "not reached"
-            table.append(f"| {label(*key)} | {mode} | {len(values)} ({reached}) | {mean[-1]:.2f} at {int(steps[-1]):,}"
-                         f" | {to_half} |")  # fmt: skip
+            row = table_row(label(*key), mode, by_mode[mode], args.steps)
+            table.append(row or "")
         ax.set_title(label(*key), fontsize=9)
         ax.set_xlabel("env steps")
         # 1 evaluation episode on a fixed layout (every episode is the same), 10 on per-episode layouts

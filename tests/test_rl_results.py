@@ -174,3 +174,18 @@ def test_finish_by_refuses_an_unreadable_time():
     with pytest.raises(SystemExit):
         drv.parse_args(["--finish-by", "midnight"])
     assert drv.parse_deadline("00:05") > dt.datetime.now()  # the next 00:05
+
+
+def test_table_row_reports_the_late_mean_beside_the_last_point():
+    plot = load_example("plot_rl")
+    steps = range(0, 35_000, 5000)  # 7 evaluations
+    # one evaluation episode: each point is 0 or 1; seed 1 is still running (6 points)
+    seeds = {
+        0: dict(zip(steps, [0, 0, 1, 1, 1, 0, 0], strict=True)),
+        1: dict(zip(steps[:6], [0, 1, 1, 1, 1, 1], strict=True)),
+    }
+    row = plot.table_row("reach", "marvl", seeds, budget=30_000)
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    # common steps 0-25k: means 0, .5, 1, 1, 1, .5; final .5 at 25k, last 5 (5k-25k) = 0.8, 50% first at 5k
+    assert cells == ["reach", "marvl", "2 (1)", "0.50 at 25,000", "0.80 (5,000-25,000)", "5,000"]
+    assert plot.table_row("reach", "sparse", {0: {}}, budget=30_000) is None
