@@ -243,6 +243,14 @@ def cmd_finetune(args: argparse.Namespace) -> int:
     return 0
 
 
+def _image_side(text: str) -> int | str:
+    if text == "auto":
+        return text
+    if not text.isdigit() or int(text) < 1:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a side in pixels (e.g. 128) or 'auto'")
+    return int(text)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="marvl", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -318,7 +326,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--held-out-cameras", nargs="+", help="cameras reported separately (e.g. the backbone's held-out)")
     p.add_argument("--seeds", nargs="+", type=int, default=[100, 101, 102], help="oracle seeds (held out)")
     p.add_argument("--calibration-steps", type=int, default=500)
-    p.add_argument("--image-size", type=int, help="render square frames of this side (default: the suite's, 224)")
+    p.add_argument(
+        "--image-size", type=_image_side, metavar="PX|auto",
+        help="render square frames of this side (default: the suite's, 224); auto: the RL env's frame for the "
+        "backbone (twice its input: 128 for mini)",
+    )  # fmt: skip
     p.add_argument(
         "--render-quality", choices=RENDER_QUALITIES, help="the envs' render_quality (default: fast; MuJoCo suites)"
     )

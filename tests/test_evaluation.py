@@ -7,9 +7,11 @@ import math
 from pathlib import Path
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
 import pytest
 
+import marvl_envs  # noqa: F401  (registers the ids)
 from marvl_envs.errors import MarvlError
 from marvl_envs.training.evaluation import evaluate_reward, summary_table
 from marvl_envs.training.evaluation import metrics as M
@@ -147,6 +149,7 @@ def test_small_run_numbers_are_in_range(small_run: tuple[dict[str, Any], Path]) 
     task = result["per_task"]["reach"]
     (oracle_ep,) = task["episodes"]["oracle"]
     assert oracle_ep["first_success"] is not None
+    assert task["frame_size"] == [224, 224]  # the suite's frame by default
     assert oracle_ep["steps"] == oracle_ep["first_success"] + 10  # first success + 10 steps
     for cam in ("corner2", "corner3"):
         res = task["cameras"][cam]
@@ -194,3 +197,32 @@ def test_render_quality_reaches_the_envs(tmp_path: Path) -> None:
     # reach the env and be refused there by name (not silently scored on the default render)
     with pytest.raises(MarvlError, match="render_quality"):
         evaluate_reward("tiny-random", ["reach"], None, [100], tmp_path, render_quality="nope", progress=False)
+
+
+def test_image_size_auto_scores_the_rl_envs_frame(tmp_path: Path) -> None:
+    # the frame an RL env with this backbone renders (image_size="auto": twice tiny-random's 64 px input)
+    result = evaluate_reward(
+        "tiny-random", ["reach"], ["corner2"], [100], tmp_path, calibration_steps=10, random_steps=10,
+        held_out_cameras=[], image_size="auto", figures=False, progress=False,
+    )  # fmt: skip
+    env = gym.make("MARVL-reach-v0", backbone="tiny-random", calibration_steps=1)
+    try:
+        assert result["per_task"]["reach"]["frame_size"] == list(env.unwrapped.image_size) == [128, 128]
+    finally:
+        env.close()
+    assert result["image_size"] == "auto"
+    for bad in (0, "big"):
+        with pytest.raises(MarvlError, match="image_size"):
+            evaluate_reward("tiny-random", ["reach"], None, [100], tmp_path, image_size=bad, progress=False)
+
+
+def test_eval_reward_cli_reads_a_side_or_auto_and_refuses_the_rest(capsys: pytest.CaptureFixture[str]) -> None:
+    from marvl_envs.cli import build_parser
+
+    parser = build_parser()
+    assert parser.parse_args(["eval-reward", "--image-size", "auto"]).image_size == "auto"
+    assert parser.parse_args(["eval-reward", "--image-size", "128"]).image_size == 128
+    for bad in ("0", "12px"):
+        with pytest.raises(SystemExit):
+            parser.parse_args(["eval-reward", "--image-size", bad])
+        assert f"{bad!r}: expected a side in pixels" in capsys.readouterr().err

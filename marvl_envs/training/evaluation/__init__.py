@@ -76,7 +76,7 @@ def evaluate_reward(
     calibration_seed: int = CALIBRATION_SEED,
     calibration_episode_steps: int | None = None,
     device: str | None = None,
-    image_size: int | None = None,
+    image_size: int | str | None = None,
     render_quality: str | None = None,
     figures: bool = True,
     progress: bool = True,
@@ -92,6 +92,8 @@ def evaluate_reward(
             length, as online calibration; shorter gives theta from more layouts).
         image_size: render square frames of this side (default: the suite's, 224); the encoder resizes them
             to its input, so this measures rendering at the input size vs rendering large and downsampling.
+            ``"auto"``: the frame an RL env with this backbone renders (``image_size="auto"``: twice the
+            encoder's input, up to the suite's; 128 px for ``mini``). Each task's ``frame_size`` says which.
         render_quality: the envs' ``render_quality`` (default: the env default, ``fast``); MuJoCo suites only.
         figures: write the PNGs (eval.json is always written).
 
@@ -117,6 +119,8 @@ def evaluate_reward(
             raise unknown_choice("task", t, reg.tasks)
     if not tasks or not seeds:
         raise MarvlError("evaluate_reward needs at least one task and one seed")
+    if image_size is not None and image_size != "auto" and (not str(image_size).isdigit() or int(image_size) < 1):
+        raise MarvlError(f"image_size={image_size!r}: expected a side in pixels (e.g. 128), 'auto' or None")
     if any(calibration_seed <= s < calibration_seed + calibration_steps for s in seeds):
         raise MarvlError(f"calibration seeds from {calibration_seed} overlap the evaluated seeds {list(seeds)}")
     spec = resolve_backbone(backbone)

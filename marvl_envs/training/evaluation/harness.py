@@ -75,14 +75,18 @@ def evaluate_task(
     switch_cameras: Sequence[str],
     on_step: Callable[[], None],
     calibration_episode_steps: int | None = None,
-    image_size: int | None = None,
+    image_size: int | str | None = None,
     render_quality: str | None = None,
 ) -> dict[str, Any]:
     """Every metric of one task over ``cameras`` x ``seeds``; also the first seed's curves (``traces``)."""
-    from marvl_envs.env import MarvlEnv
+    from marvl_envs.env import MarvlEnv, resolve_image_size
 
     reg = catalog.registry()
-    size = None if image_size is None else (image_size, image_size)
+    size: tuple[int, int] | None = None  # None: the suite's
+    if image_size == "auto":  # the frame an RL env with this encoder renders (MarvlEnv's image_size="auto")
+        size = resolve_image_size(None, reg.suites[reg.tasks[task].suite].image_size, encoder)
+    elif image_size is not None:
+        size = (int(image_size), int(image_size))
     env = MarvlEnv(task, reward="sparse", image_size=size, render_quality=render_quality)  # None: the suite's
     try:
         specs = {c: reg.camera(task, c) for c in cameras}
@@ -123,6 +127,7 @@ def evaluate_task(
         "instruction": env.task_spec.instruction,
         "stages": [s.text for s in env.task_spec.stages],
         "params": params.as_dict(),
+        "frame_size": list(env.image_size),
         "backend": backend,
         "episodes": {
             "calibration": [{"seed": e.seed, "steps": e.n_steps} for e in cal],
