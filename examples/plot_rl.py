@@ -2,11 +2,12 @@
 
     python examples/plot_rl.py [--results docs/rl/results.csv] [--out docs/rl/success.png] [--steps 100000]
 
-One panel per task (and camera variant), one colour per reward mode: mean success rate over seeds with a
-95% bootstrap band over seeds. Prints a markdown table (also written next to the figure as table.md):
-final success (mean over seeds at the last step every seed reached), the mean over the last 5 evaluations
-(one evaluation episode on a fixed layout makes a single point 0 or 1), the first evaluation step where
-the mean reaches 0.5, and how many seeds reached the budget.
+One panel per task (and camera variant), one colour per reward mode: mean success rate over the seeds that
+reached the budget (over every seed while none has) with a 95% bootstrap band over seeds. Prints a markdown
+table (also written next to the figure as table.md): how many seeds ran (and reached the budget), final
+success (mean over those seeds at the last step they all reached), the mean over the last 5 evaluations (one
+evaluation episode on a fixed layout makes a single point 0 or 1) and the first evaluation step where the
+mean reaches 0.5.
 """
 
 from __future__ import annotations
@@ -59,19 +60,27 @@ def common_curve(seeds: dict[int, dict[int, float]]) -> tuple[np.ndarray, np.nda
 LATE_POINTS = 5  # "late success": the last 5 evaluations (25k steps at the grid's 5k), less 0/1 noise than one point
 
 
+def finished_first(seeds: dict[int, dict[int, float]], budget: int) -> dict[int, dict[int, float]]:
+    """The seeds that reached the budget; all of them while none has (a run in progress would otherwise cut
+    every finished seed's curve at its own last evaluation)."""
+    finished = {s: curve for s, curve in seeds.items() if curve and max(curve) >= budget}
+    return finished or seeds
+
+
 def table_row(cell: str, mode: str, seeds: dict[int, dict[int, float]], budget: int) -> str | None:
-    """One markdown row: seeds (at the budget), final success, late success, steps to 50% (of the seed mean)."""
-    steps, values = common_curve(seeds)
+    """One markdown row: seeds (at the budget), final success, late success, steps to 50% (of the seed mean,
+    over the finished seeds: :func:`finished_first`)."""
+    steps, values = common_curve(finished_first(seeds, budget))
     if steps.size == 0:
         return None
     mean = values.mean(axis=0)
-    reached = sum(max(curve) >= budget for curve in seeds.values())
+    reached = sum(bool(curve) and max(curve) >= budget for curve in seeds.values())
     hit = steps[np.flatnonzero(mean >= 0.5)]
     to_half = f"{int(hit[0]):,}" if hit.size else "not reached"
     late = mean[-LATE_POINTS:]
     late_text = f"{late.mean():.2f} ({int(steps[-len(late)]):,}-{int(steps[-1]):,})"
     final = f"{mean[-1]:.2f} at {int(steps[-1]):,}"
-    return f"| {cell} | {mode} | {len(values)} ({reached}) | {final} | {late_text} | {to_half} |"
+    return f"| {cell} | {mode} | {len(seeds)} ({reached}) | {final} | {late_text} | {to_half} |"
 
 
 def bootstrap_band(values: np.ndarray, n: int = 2000, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
@@ -110,7 +119,7 @@ def main() -> None:
     for ax, key in zip(axes.flat, panels, strict=False):
         by_mode = runs[key]
         for mode in sorted(by_mode, key=lambda m: (MODE_ORDER.index(m) if m in MODE_ORDER else 99, m)):
-            steps, values = common_curve(by_mode[mode])
+            steps, values = common_curve(finished_first(by_mode[mode], args.steps))
             if steps.size == 0:
                 continue
             mean = values.mean(axis=0)

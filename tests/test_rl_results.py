@@ -179,13 +179,24 @@ def test_finish_by_refuses_an_unreadable_time():
 def test_table_row_reports_the_late_mean_beside_the_last_point():
     plot = load_example("plot_rl")
     steps = range(0, 35_000, 5000)  # 7 evaluations
-    # one evaluation episode: each point is 0 or 1; seed 1 is still running (6 points)
+    # one evaluation episode: each point is 0 or 1; both reached the 25k budget, seed 0 evaluated once more
     seeds = {
         0: dict(zip(steps, [0, 0, 1, 1, 1, 0, 0], strict=True)),
         1: dict(zip(steps[:6], [0, 1, 1, 1, 1, 1], strict=True)),
     }
-    row = plot.table_row("reach", "marvl", seeds, budget=30_000)
+    row = plot.table_row("reach", "marvl", seeds, budget=25_000)
     cells = [c.strip() for c in row.strip("|").split("|")]
     # common steps 0-25k: means 0, .5, 1, 1, 1, .5; final .5 at 25k, last 5 (5k-25k) = 0.8, 50% first at 5k
-    assert cells == ["reach", "marvl", "2 (1)", "0.50 at 25,000", "0.80 (5,000-25,000)", "5,000"]
+    assert cells == ["reach", "marvl", "2 (2)", "0.50 at 25,000", "0.80 (5,000-25,000)", "5,000"]
     assert plot.table_row("reach", "sparse", {0: {}}, budget=30_000) is None
+
+
+def test_a_run_in_progress_does_not_cut_the_finished_seeds_curves():
+    plot = load_example("plot_rl")
+    done = {t: 1.0 for t in range(0, 30_000, 5000)}
+    seeds = {0: done, 1: dict(done), 2: {0: 0.0, 5000: 0.0}}  # seed 2 has just started
+    cells = [c.strip() for c in plot.table_row("reach", "dense", seeds, budget=25_000).strip("|").split("|")]
+    assert cells[2:4] == ["3 (2)", "1.00 at 25,000"]  # the two finished seeds, to the budget
+    early = {0: {0: 0.0, 5000: 1.0}, 1: {0: 0.0}}  # none finished: every seed, on the steps they share
+    cells = [c.strip() for c in plot.table_row("reach", "dense", early, budget=25_000).strip("|").split("|")]
+    assert cells[2:4] == ["2 (0)", "0.00 at 0"]
