@@ -30,14 +30,13 @@ from typing import Any
 
 import marvl_envs
 from marvl_envs import catalog
+from marvl_envs.reward.modes import MODES, get_mode
 from marvl_envs.specs import RENDER_QUALITIES
 from marvl_envs.threads import THREAD_VARS
 
 ROOT = Path(__file__).resolve().parent.parent
 PAPER_TASKS = ("reach", "button-press-topdown", "window-close", "panda-reach")
 DEFAULT_MODES = ("sparse", "marvl", "dense")
-UNGATED = ("sparse", "dense", "clip", "vlmrm", "tdp", "marvl-no-cts")  # modes with no CTS threshold to calibrate
-FRAMELESS = ("sparse", "dense")  # modes that render nothing (the simulator's own reward)
 # outside the work tree, which a new session lays anew; checkpoints and logs live here, results in git
 DEFAULT_RUNS = Path(os.environ.get("MARVL_CACHE", Path.home() / ".cache" / "marvl_envs")).expanduser() / "rl-runs"
 COLUMNS = ("task", "camera", "mode", "algo", "seed", "step", "success_rate", "goal_obs", "layout")
@@ -118,7 +117,7 @@ def parse_deadline(text: str) -> dt.datetime:
 
 def kind(env_id: str, mode: str) -> tuple[str, bool]:
     """What a run's speed depends on here: its backend and whether it renders and encodes every step."""
-    return catalog.id_backend(env_id), mode not in FRAMELESS
+    return catalog.id_backend(env_id), get_mode(mode).uses_vlm
 
 
 def run_seconds(args: argparse.Namespace) -> dict[tuple[str, bool], float]:
@@ -130,8 +129,8 @@ def run_seconds(args: argparse.Namespace) -> dict[tuple[str, bool], float]:
             ran = json.loads((done.parent / "args.json").read_text())
         except (OSError, ValueError, KeyError):
             continue  # a run folder of another layout of this script: no estimate from it
-        if ran.get("env") in catalog.env_ids() and speed > 0:
-            key = kind(ran["env"], ran.get("reward", ""))
+        if ran.get("env") in catalog.env_ids() and ran.get("reward") in MODES and speed > 0:
+            key = kind(ran["env"], ran["reward"])
             worst[key] = max(worst.get(key, 0.0), args.steps / speed)
     return worst
 
@@ -167,7 +166,7 @@ def is_metaworld(task: str) -> bool:
 
 def render_quality(args: argparse.Namespace, run: Run) -> str | None:
     """The render_quality a run's frames use: MuJoCo's option (Meta-World's), for the modes that render."""
-    return args.render_quality if is_metaworld(run.task) and run.mode not in FRAMELESS else None
+    return args.render_quality if is_metaworld(run.task) and get_mode(run.mode).uses_vlm else None
 
 
 def run_dir(args: argparse.Namespace, run: Run) -> Path:
@@ -189,8 +188,9 @@ def train_command(args: argparse.Namespace, run: Run) -> list[str]:
         cmd += ["--eval-episodes", str(args.eval_episodes)]
     if is_metaworld(run.task):
         cmd += ["--goal-observation", args.goal_observation]
-    if render_quality(args, run):
-        cmd += ["--render-quality", str(render_quality(args, run))]
+    quality = render_quality(args, run)
+    if quality:
+        cmd += ["--render-quality", quality]
     return cmd
 
 
@@ -198,7 +198,7 @@ def calibration_command(args: argparse.Namespace, run: Run) -> tuple[Path, list[
     """``marvl calibrate`` for a gated mode (None for the others): once per (id, mode), and per seed on a
     fixed layout (train.py sets ``layout_seed`` to the run seed), with the run's render quality, so its file
     is the one ``calibration="auto"`` finds; with the marker file that says it ran."""
-    if run.mode in UNGATED:
+    if not get_mode(run.mode).gated:  # no CTS threshold to calibrate
         return None
     fixed = run.layout(args.goal_observation) == "fixed"
     quality = render_quality(args, run)

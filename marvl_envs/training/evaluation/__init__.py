@@ -103,6 +103,7 @@ def evaluate_reward(
 
     from marvl_envs import catalog
     from marvl_envs.encoders import get_encoder, resolve_backbone
+    from marvl_envs.env import check_image_size
     from marvl_envs.errors import MarvlError, unknown_choice
     from marvl_envs.reward.modes import MODES, resolve_params
     from marvl_envs.training.evaluation.harness import evaluate_task, separability
@@ -119,8 +120,7 @@ def evaluate_reward(
             raise unknown_choice("task", t, reg.tasks)
     if not tasks or not seeds:
         raise MarvlError("evaluate_reward needs at least one task and one seed")
-    if image_size is not None and image_size != "auto" and (not str(image_size).isdigit() or int(image_size) < 1):
-        raise MarvlError(f"image_size={image_size!r}: expected a side in pixels (e.g. 128), 'auto' or None")
+    check_image_size(image_size)  # before the encoder loads
     if any(calibration_seed <= s < calibration_seed + calibration_steps for s in seeds):
         raise MarvlError(f"calibration seeds from {calibration_seed} overlap the evaluated seeds {list(seeds)}")
     spec = resolve_backbone(backbone)

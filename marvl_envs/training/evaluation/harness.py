@@ -79,14 +79,12 @@ def evaluate_task(
     render_quality: str | None = None,
 ) -> dict[str, Any]:
     """Every metric of one task over ``cameras`` x ``seeds``; also the first seed's curves (``traces``)."""
-    from marvl_envs.env import MarvlEnv, resolve_image_size
+    from marvl_envs.env import MarvlEnv, check_image_size, resolve_image_size
 
     reg = catalog.registry()
-    size: tuple[int, int] | None = None  # None: the suite's
+    size = check_image_size(image_size)  # None: the suite's
     if image_size == "auto":  # the frame an RL env with this encoder renders (MarvlEnv's image_size="auto")
         size = resolve_image_size(None, reg.suites[reg.tasks[task].suite].image_size, encoder)
-    elif image_size is not None:
-        size = (int(image_size), int(image_size))
     env = MarvlEnv(task, reward="sparse", image_size=size, render_quality=render_quality)  # None: the suite's
     try:
         specs = {c: reg.camera(task, c) for c in cameras}
