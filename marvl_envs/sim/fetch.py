@@ -154,7 +154,7 @@ class FetchAdapter(SimAdapter):
     # --- state ---------------------------------------------------------------------------------------------------
     def get_state(self) -> dict[str, Any]:
         return {
-            "physics": exact_state(self.env.model, self.env.data),  # not restore_physics: see mujoco_frames.KINEMATICS
+            "physics": exact_state(self.env.model, self.env.data),  # no mj_forward: mujoco_frames.KINEMATICS
             "goal": np.array(self.env.goal),
             "obs": {k: v.copy() for k, v in self._obs.items()},
             "init_obs": {k: v.copy() for k, v in self._init_obs.items()},

@@ -18,6 +18,7 @@ Facts about metaworld 3.1.1 this adapter exists to handle:
 
 from __future__ import annotations
 
+import copy
 import os
 from collections.abc import Callable
 from typing import Any
@@ -33,9 +34,9 @@ from marvl_envs.sim.mujoco_frames import (  # noqa: F401  (RENDER_SETTINGS, free
     RENDER_SETTINGS,
     MujocoFrames,
     check_display,
+    exact_state,
     free_camera,
-    physics_state,
-    restore_physics,
+    restore_exact_state,
 )
 from marvl_envs.specs import GOAL_OBSERVATIONS, CameraSpec, SuiteSpec, TaskSpec
 
@@ -43,6 +44,16 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # headless; before metaworld first im
 
 import mujoco
 from metaworld.env_dict import ALL_V3_ENVIRONMENTS
+
+# What Meta-World's reset() and each task's reset_model() keep as attributes of the env for the episode: the goal,
+# the object's and hand's start (init_tcp, obj_init_pos, ...; the dense reward and success read them), the task
+# vector, the path length and the previous observation. Which ones exist differs per task, so a snapshot takes
+# every array and scalar attribute (the constants among them are put back unchanged).
+EPISODE_ATTRIBUTE_TYPES = (np.ndarray, np.generic, int, float, type(None))
+
+
+def episode_attributes(env: Any) -> dict[str, Any]:
+    return {k: copy.deepcopy(v) for k, v in vars(env).items() if isinstance(v, EPISODE_ATTRIBUTE_TYPES)}
 
 
 def metaworld_task_names() -> list[str]:
@@ -153,12 +164,29 @@ class MetaWorldAdapter(SimAdapter):
 
     # --- state ---------------------------------------------------------------------------------------------------
     def get_state(self) -> dict[str, Any]:
-        state = physics_state(self.env.model, self.env.data)
-        return {"physics": state, "obs": self._obs.copy(), "info": dict(self._info), "steps": self._steps}
+        env = self.env
+        return {
+            "physics": exact_state(env.model, env.data),  # no mj_forward: mujoco_frames.KINEMATICS
+            # reset_model places the episode's bodies and goal site in the model itself, outside the physics state
+            "placement": {"body_pos": env.model.body_pos.copy(), "site_pos": env.model.site_pos.copy()},
+            "task": episode_attributes(env),
+            "rng": env.np_random.bit_generator.state,  # the next unseeded reset's layout
+            "obs": self._obs.copy(),
+            "init_obs": self._init_obs.copy(),
+            "info": dict(self._info),
+            "steps": self._steps,
+        }
 
     def set_state(self, state: dict[str, Any]) -> None:
-        restore_physics(self.env.model, self.env.data, state["physics"])
-        self._obs, self._info, self._steps = state["obs"].copy(), dict(state["info"]), state["steps"]
+        env = self.env
+        env.model.body_pos[:] = state["placement"]["body_pos"]
+        env.model.site_pos[:] = state["placement"]["site_pos"]
+        for name, value in state["task"].items():
+            setattr(env, name, copy.deepcopy(value))
+        env.np_random.bit_generator.state = state["rng"]
+        restore_exact_state(env.model, env.data, state["physics"])
+        self._obs, self._init_obs = state["obs"].copy(), state["init_obs"].copy()
+        self._info, self._steps = dict(state["info"]), state["steps"]
 
     def backend_version(self) -> str:
         from importlib.metadata import version

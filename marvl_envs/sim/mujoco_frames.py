@@ -226,27 +226,18 @@ class MujocoFrames:
 
 
 def physics_state(model: Any, data: Any) -> np.ndarray:
-    """The full integration state (``mj_getState``), which :func:`restore_physics` puts back exactly."""
+    """The full integration state (``mj_getState``); :func:`exact_state` adds what keeps a restore exact."""
     spec = mujoco.mjtState.mjSTATE_INTEGRATION
     state = np.empty(mujoco.mj_stateSize(model, spec))
     mujoco.mj_getState(model, data, state, spec)
     return state
 
 
-def restore_physics(model: Any, data: Any, state: np.ndarray) -> None:
-    """Put back a :func:`physics_state` and recompute the derived quantities (``mj_forward``).
-
-    ``mj_forward`` also re-solves the constraints and so overwrites the solver's warm start: the next steps then
-    differ from the original ones in the last bits (more on contact-rich scenes). :func:`exact_state` /
-    :func:`restore_exact_state` avoid that."""
-    mujoco.mj_setState(model, data, state, mujoco.mjtState.mjSTATE_INTEGRATION)
-    mujoco.mj_forward(model, data)
-
-
 # what a frame (and a backend's observation) is read from besides the integration state: after mj_step these
 # describe the state before the last substep; restoring them as saved, rather than recomputing them with
-# mj_forward, keeps the warm start, so a restored episode continues bit for bit (Fetch Slide drifted 0.1 m in
-# 20 steps with mj_forward; Franka Kitchen by 1e-13 within 8)
+# mj_forward (which also re-solves the constraints and so overwrites the solver's warm start), keeps the warm
+# start, so a restored episode continues bit for bit (Fetch Slide drifted 0.1 m in 20 steps with mj_forward;
+# Franka Kitchen by 1e-13 within 8)
 KINEMATICS = (
     *("xpos", "xquat", "xmat", "xipos", "ximat", "geom_xpos", "geom_xmat", "site_xpos", "site_xmat"),
     *("cam_xpos", "cam_xmat", "light_xpos", "light_xdir", "mocap_pos", "mocap_quat"),
