@@ -6,8 +6,9 @@ One panel per task (and camera variant), one colour per reward mode: mean succes
 reached the budget (over every seed while none has) with a 95% bootstrap band over seeds. Prints a markdown
 table (also written next to the figure as table.md): how many seeds ran (and reached the budget), final
 success (mean over those seeds at the last step they all reached), the mean over the last 5 evaluations (one
-evaluation episode on a fixed layout makes a single point 0 or 1) and the first evaluation step where the
-mean reaches 0.5.
+evaluation episode on a fixed layout makes a single point 0 or 1), the first evaluation step where the
+mean reaches 0.5, and how many seeds ever succeeded and in how many of their evaluations (with one episode per
+point, a seed that succeeds once and loses it again shows only here).
 """
 
 from __future__ import annotations
@@ -69,7 +70,8 @@ def finished_first(seeds: dict[int, dict[int, float]], budget: int) -> dict[int,
 
 def table_row(cell: str, mode: str, seeds: dict[int, dict[int, float]], budget: int) -> str | None:
     """One markdown row: seeds (at the budget), final success, late success, steps to 50% (of the seed mean,
-    over the finished seeds: :func:`finished_first`)."""
+    over the finished seeds: :func:`finished_first`), and of those seeds how many ever succeeded and in how many
+    of their evaluations (on the steps they share)."""
     steps, values = common_curve(finished_first(seeds, budget))
     if steps.size == 0:
         return None
@@ -80,7 +82,8 @@ def table_row(cell: str, mode: str, seeds: dict[int, dict[int, float]], budget: 
     late = mean[-LATE_POINTS:]
     late_text = f"{late.mean():.2f} ({int(steps[-len(late)]):,}-{int(steps[-1]):,})"
     final = f"{mean[-1]:.2f} at {int(steps[-1]):,}"
-    return f"| {cell} | {mode} | {len(seeds)} ({reached}) | {final} | {late_text} | {to_half} |"
+    ever = f"{int((values > 0).any(axis=1).sum())} of {len(values)}; {int((values > 0).sum())} of {values.size}"
+    return f"| {cell} | {mode} | {len(seeds)} ({reached}) | {final} | {late_text} | {to_half} | {ever} |"
 
 
 def bootstrap_band(values: np.ndarray, n: int = 2000, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
@@ -113,8 +116,9 @@ def main() -> None:
     rows_n = -(-len(panels) // cols)
     fig, axes = subplots(rows_n, cols, figsize=(4.2 * cols, 3.2 * rows_n), squeeze=False)
     table = [
-        f"| task | mode | seeds (at budget) | final success | last {LATE_POINTS} evaluations | steps to 50% |",
-        "|---|---|---|---|---|---|",
+        f"| task | mode | seeds (at budget) | final success | last {LATE_POINTS} evaluations | steps to 50% "
+        "| seeds that succeeded; successful evaluations |",
+        "|---|---|---|---|---|---|---|",
     ]
     for ax, key in zip(axes.flat, panels, strict=False):
         by_mode = runs[key]

@@ -186,8 +186,14 @@ def test_table_row_reports_the_late_mean_beside_the_last_point():
     }
     row = plot.table_row("reach", "marvl", seeds, budget=25_000)
     cells = [c.strip() for c in row.strip("|").split("|")]
-    # common steps 0-25k: means 0, .5, 1, 1, 1, .5; final .5 at 25k, last 5 (5k-25k) = 0.8, 50% first at 5k
-    assert cells == ["reach", "marvl", "2 (2)", "0.50 at 25,000", "0.80 (5,000-25,000)", "5,000"]
+    # common steps 0-25k: means 0, .5, 1, 1, 1, .5; final .5 at 25k, last 5 (5k-25k) = 0.8, 50% first at 5k;
+    # both seeds succeeded, in 3 + 5 of their 2 x 6 shared evaluations (seed 0's point at 30k is past the budget)
+    assert cells == ["reach", "marvl", "2 (2)", "0.50 at 25,000", "0.80 (5,000-25,000)", "5,000", "2 of 2; 8 of 12"]
+    # one seed of three succeeds once (at 15k) and loses it: only the last column shows it
+    once = {0: dict.fromkeys(steps, 0.0), 1: dict(zip(steps, [0, 0, 0, 1, 0, 0, 0], strict=True)),
+            2: dict.fromkeys(steps, 0.0)}  # fmt: skip
+    cells = [c.strip() for c in plot.table_row("reach", "sparse", once, budget=25_000).strip("|").split("|")]
+    assert cells[3:] == ["0.00 at 30,000", "0.07 (10,000-30,000)", "not reached", "1 of 3; 1 of 21"]
     assert plot.table_row("reach", "sparse", {0: {}}, budget=30_000) is None
 
 
