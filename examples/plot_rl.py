@@ -8,7 +8,8 @@ table (also written next to the figure as table.md): how many seeds ran (and rea
 success (mean over those seeds at the last step they all reached), the mean over the last 5 evaluations (one
 evaluation episode on a fixed layout makes a single point 0 or 1), the first evaluation step where the
 mean reaches 0.5, and how many seeds ever succeeded and in how many of their evaluations (with one episode per
-point, a seed that succeeds once and loses it again shows only here).
+point, a seed that succeeds once and loses it again shows only here). A second table (per-seed.md) gives each
+run in words: when it first succeeded, in how many evaluations, and its last point.
 """
 
 from __future__ import annotations
@@ -86,6 +87,39 @@ def table_row(cell: str, mode: str, seeds: dict[int, dict[int, float]], budget: 
     return f"| {cell} | {mode} | {len(seeds)} ({reached}) | {final} | {late_text} | {to_half} | {ever} |"
 
 
+def kilo(step: int) -> str:
+    return f"{step // 1000}k" if step and step % 1000 == 0 else f"{step:,}"
+
+
+def seed_summary(curve: dict[int, float], budget: int) -> str:
+    """One run in words, up to the budget: "first at 40k; 13 of 21 evaluations; 1 at 100k" (an evaluation
+    counts when any of its episodes succeeded); a run short of the budget says it is in progress."""
+    steps = sorted(t for t in curve if t <= budget)
+    if not steps:
+        return "-"
+    hits = [t for t in steps if curve[t] > 0]
+    first = f"first at {kilo(hits[0])}" if hits else "never"
+    last = steps[-1]
+    running = "" if last >= budget else " (in progress)"
+    return f"{first}; {len(hits)} of {len(steps)} evaluations; {curve[last]:g} at {kilo(last)}{running}"
+
+
+def per_seed_table(runs: dict[tuple[str, str], dict[str, dict[int, dict[int, float]]]], budget: int) -> list[str]:
+    """Markdown: one row per (task, seed), one column per reward mode, each cell :func:`seed_summary`."""
+    modes = sorted({m for by_mode in runs.values() for m in by_mode}, key=mode_rank)
+    lines = ["| task | seed | " + " | ".join(modes) + " |", "|---|---|" + "---|" * len(modes)]
+    for key in sorted(runs, key=lambda k: (k[1] != "default", k)):
+        by_mode = runs[key]
+        for seed in sorted({s for seeds in by_mode.values() for s in seeds}):
+            cells = [seed_summary(by_mode[m][seed], budget) if seed in by_mode.get(m, {}) else "-" for m in modes]
+            lines.append(f"| {label(*key)} | {seed} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def mode_rank(mode: str) -> tuple[int, str]:
+    return (MODE_ORDER.index(mode) if mode in MODE_ORDER else 99, mode)
+
+
 def bootstrap_band(values: np.ndarray, n: int = 2000, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """95% bootstrap interval of the mean over seeds (rows), per column."""
     rng = np.random.default_rng(seed)
@@ -122,7 +156,7 @@ def main() -> None:
     ]
     for ax, key in zip(axes.flat, panels, strict=False):
         by_mode = runs[key]
-        for mode in sorted(by_mode, key=lambda m: (MODE_ORDER.index(m) if m in MODE_ORDER else 99, m)):
+        for mode in sorted(by_mode, key=mode_rank):
             steps, values = common_curve(finished_first(by_mode[mode], args.steps))
             if steps.size == 0:
                 continue
@@ -147,8 +181,10 @@ def main() -> None:
     fig.savefig(args.out, dpi=110)
     text = "\n".join(table)
     (args.out.parent / "table.md").write_text(text + "\n")
-    print(text)
-    print(f"wrote {args.out} and {args.out.parent / 'table.md'}")
+    per_seed = "\n".join(per_seed_table(runs, args.steps))
+    (args.out.parent / "per-seed.md").write_text(per_seed + "\n")
+    print(text, per_seed, sep="\n\n")
+    print(f"wrote {args.out}, {args.out.parent / 'table.md'} and {args.out.parent / 'per-seed.md'}")
 
 
 if __name__ == "__main__":

@@ -206,3 +206,27 @@ def test_a_run_in_progress_does_not_cut_the_finished_seeds_curves():
     early = {0: {0: 0.0, 5000: 1.0}, 1: {0: 0.0}}  # none finished: every seed, on the steps they share
     cells = [c.strip() for c in plot.table_row("reach", "dense", early, budget=25_000).strip("|").split("|")]
     assert cells[2:4] == ["2 (0)", "0.00 at 0"]
+
+
+def test_per_seed_table_says_when_each_run_first_succeeded_and_where_it_ended():
+    plot = load_example("plot_rl")
+    steps = range(0, 30_000, 5000)  # 6 evaluations, budget 25k
+    runs = {
+        ("reach", "default"): {
+            "marvl": {0: dict(zip(steps, [0, 0, 1, 1, 0, 1], strict=True)), 1: dict.fromkeys(steps, 0.0)},
+            "sparse": {0: {0: 0.0, 5000: 0.0, 10_000: 1.0}},  # in progress; no seed 1 yet
+        },
+        ("panda-reach", "default"): {"dense": {0: dict(zip(steps, [0, 0.3, 0.7, 1, 1, 1], strict=True))}},
+    }
+    lines = plot.per_seed_table(runs, budget=25_000)
+    assert lines[0] == "| task | seed | sparse | dense | marvl |"  # the plot's mode order, every mode once
+    split = [[c.strip() for c in line.strip("|").split("|")] for line in lines[2:]]
+    cells = {(task, seed): rest for task, seed, *rest in split}
+    assert list(cells) == [("panda-reach", "0"), ("reach", "0"), ("reach", "1")]
+    assert cells[("reach", "0")] == ["first at 10k; 1 of 3 evaluations; 1 at 10k (in progress)", "-",
+                                     "first at 10k; 3 of 6 evaluations; 1 at 25k"]  # fmt: skip
+    assert cells[("reach", "1")] == ["-", "-", "never; 0 of 6 evaluations; 0 at 25k"]
+    # 10 episodes per Panda evaluation: one success among them counts the evaluation
+    assert cells[("panda-reach", "0")][1] == "first at 5k; 5 of 6 evaluations; 1 at 25k"
+    assert plot.seed_summary({30_000: 1.0}, budget=25_000) == "-"  # nothing up to the budget
+    assert plot.seed_summary({0: 0.5}, budget=0) == "first at 0; 1 of 1 evaluations; 0.5 at 0"
