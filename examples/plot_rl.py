@@ -18,6 +18,7 @@ import argparse
 import csv
 from collections import defaultdict
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -104,20 +105,25 @@ def seed_summary(curve: dict[int, float], budget: int) -> str:
     return f"{first}; {len(hits)} of {len(steps)} evaluations; {curve[last]:g} at {kilo(last)}{running}"
 
 
+def mode_rank(mode: str) -> tuple[int, str]:
+    return (MODE_ORDER.index(mode) if mode in MODE_ORDER else 99, mode)
+
+
+def panel_order(runs: dict[tuple[str, str], Any]) -> list[tuple[str, str]]:
+    """(task, camera) keys, default cameras first: the figure's panels and the per-seed table's rows alike."""
+    return sorted(runs, key=lambda k: (k[1] != "default", k))
+
+
 def per_seed_table(runs: dict[tuple[str, str], dict[str, dict[int, dict[int, float]]]], budget: int) -> list[str]:
     """Markdown: one row per (task, seed), one column per reward mode, each cell :func:`seed_summary`."""
     modes = sorted({m for by_mode in runs.values() for m in by_mode}, key=mode_rank)
     lines = ["| task | seed | " + " | ".join(modes) + " |", "|---|---|" + "---|" * len(modes)]
-    for key in sorted(runs, key=lambda k: (k[1] != "default", k)):
+    for key in panel_order(runs):
         by_mode = runs[key]
         for seed in sorted({s for seeds in by_mode.values() for s in seeds}):
             cells = [seed_summary(by_mode[m][seed], budget) if seed in by_mode.get(m, {}) else "-" for m in modes]
             lines.append(f"| {label(*key)} | {seed} | " + " | ".join(cells) + " |")
     return lines
-
-
-def mode_rank(mode: str) -> tuple[int, str]:
-    return (MODE_ORDER.index(mode) if mode in MODE_ORDER else 99, mode)
 
 
 def bootstrap_band(values: np.ndarray, n: int = 2000, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
@@ -145,7 +151,7 @@ def main() -> None:
     if not args.results.exists():
         raise SystemExit(f"no results at {args.results}; run examples/rl_comparison.py first")
     runs = read(args.results, args.algo)
-    panels = sorted(runs, key=lambda k: (k[1] != "default", k))
+    panels = panel_order(runs)
     cols = min(4, len(panels))
     rows_n = -(-len(panels) // cols)
     fig, axes = subplots(rows_n, cols, figsize=(4.2 * cols, 3.2 * rows_n), squeeze=False)
