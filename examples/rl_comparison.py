@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import csv
 import datetime as dt
+import fcntl
 import json
 import os
 import subprocess
@@ -40,6 +41,12 @@ DEFAULT_MODES = ("sparse", "marvl", "dense")
 # outside the work tree, which a new session lays anew; checkpoints and logs live here, results in git
 DEFAULT_RUNS = Path(os.environ.get("MARVL_CACHE", Path.home() / ".cache" / "marvl_envs")).expanduser() / "rl-runs"
 COLUMNS = ("task", "camera", "mode", "algo", "seed", "step", "success_rate", "goal_obs", "layout")
+# Until a run of a kind has finished in --out, --finish-by goes by these: steps/s of the slowest finished
+# sbx-SAC run of each kind on the 2-core CI machine with two lanes (sessions 10-11), and the wall time of
+# `marvl calibrate` per 10k random steps there. A kind missing here (fetch, kitchen) has no guess and starts.
+FIRST_GUESS_STEPS_PER_S = {("metaworld", False): 70.0, ("metaworld", True): 35.0,
+                           ("panda", False): 91.0, ("panda", True): 13.3}  # fmt: skip
+CALIBRATION_GUESS_S = {"metaworld": 240.0, "panda": 780.0}
 
 
 @dataclass(frozen=True)
@@ -93,7 +100,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument(
         "--finish-by", type=parse_deadline, metavar="HH:MM|ISO",
         help="start no run that would not finish by then (a session's end: a machine's checkpoints go with it); "
-        "a run's time is estimated from the finished runs of its kind in --out (a kind with none yet starts)",
+        "a run's time is estimated from the finished runs of its kind in --out (until one has finished, from "
+        "speeds measured on the 2-core CI machine), plus its calibration if it still needs one",
     )  # fmt: skip
     p.add_argument(
         "--merge-only", action="store_true",
@@ -121,7 +129,8 @@ def kind(env_id: str, mode: str) -> tuple[str, bool]:
 
 
 def run_seconds(args: argparse.Namespace) -> dict[tuple[str, bool], float]:
-    """Per kind, the longest a finished run in ``args.out`` would take for ``args.steps`` (from its speed)."""
+    """Per kind, the longest a finished run in ``args.out`` would take for ``args.steps`` (from its speed);
+    a kind with no finished run there yet gets its first guess (``FIRST_GUESS_STEPS_PER_S``)."""
     worst: dict[tuple[str, bool], float] = {}
     for done in args.out.glob("*/done.json"):
         try:
@@ -132,15 +141,22 @@ def run_seconds(args: argparse.Namespace) -> dict[tuple[str, bool], float]:
         if ran.get("env") in catalog.env_ids() and ran.get("reward") in MODES and speed > 0:
             key = kind(ran["env"], ran["reward"])
             worst[key] = max(worst.get(key, 0.0), args.steps / speed)
-    return worst
+    guesses = {key: args.steps / speed for key, speed in FIRST_GUESS_STEPS_PER_S.items()}
+    return {**guesses, **worst}
 
 
 def fits(args: argparse.Namespace, run: Run, estimates: dict[tuple[str, bool], float]) -> bool:
+    """Whether ``run`` would finish before ``--finish-by``: its kind's estimate, plus the calibration it
+    still needs, with 5% to spare."""
     if args.finish_by is None:
         return True
     seconds = estimates.get(kind(run.env_id, run.mode))
     if seconds is None:
-        return True  # no run of its kind has finished here yet: nothing to go by
+        return True  # no run of its kind has finished here and there is no first guess: nothing to go by
+    planned = calibration_command(args, run)
+    if planned is not None and not planned[0].exists():
+        per_10k = CALIBRATION_GUESS_S.get(catalog.id_backend(run.env_id), 0.0)
+        seconds += per_10k * args.calibration_steps / 10_000
     return dt.datetime.now() + dt.timedelta(seconds=seconds * 1.05) <= args.finish_by
 
 
@@ -234,7 +250,15 @@ def one_thread_env() -> dict[str, str]:
 
 
 def merge_results(args: argparse.Namespace, runs: list[Run]) -> int:
-    """All evaluation rows of the grid's runs into ``args.results`` (rewritten whole, atomically)."""
+    """All evaluation rows of the grid's runs into ``args.results`` (rewritten whole, atomically, under a lock:
+    two drivers of one grid share the file, and each read-merge-write must see the other's last rows)."""
+    args.results.parent.mkdir(parents=True, exist_ok=True)
+    with args.results.with_suffix(".csv.lock").open("w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes
+        return _merge_results_locked(args, runs)
+
+
+def _merge_results_locked(args: argparse.Namespace, runs: list[Run]) -> int:
     rows = []
     for run in runs:
         path = run_dir(args, run) / "evals.csv"
@@ -253,7 +277,6 @@ def merge_results(args: argparse.Namespace, runs: list[Run]) -> int:
         with args.results.open() as f:
             old = [r for r in csv.DictReader(f) if row_key(r) not in ours]
     merged = sorted([*old, *rows], key=lambda r: (r["task"], r["camera"], r["mode"], int(r["seed"]), int(r["step"])))
-    args.results.parent.mkdir(parents=True, exist_ok=True)
     tmp = args.results.with_suffix(".csv.tmp")
     with tmp.open("w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=COLUMNS)

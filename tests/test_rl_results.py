@@ -153,20 +153,71 @@ def test_finish_by_starts_only_runs_that_would_finish_in_time(tmp_path, capsys):
     soon = (dt.datetime.now() + dt.timedelta(minutes=20)).isoformat(timespec="minutes")
     args = drv.parse_args(["--out", str(tmp_path), "--finish-by", soon])
     estimates = drv.run_seconds(args)
-    assert estimates == {("metaworld", False): 2000.0}
+    assert estimates[("metaworld", False)] == 2000.0  # measured here: it replaces the first guess
     assert not drv.fits(args, drv.Run("reach", None, "sparse", 1), estimates)  # 33 min > 20
-    assert drv.fits(args, drv.Run("reach", None, "marvl", 1), estimates)  # renders: no estimate of its kind yet
-    assert drv.fits(args, drv.Run("panda-reach", None, "sparse", 1), estimates)  # another backend
+    # no run of these kinds finished here: the first guesses (from the CI machine) decide
+    assert estimates[("metaworld", True)] == 100_000 / drv.FIRST_GUESS_STEPS_PER_S[("metaworld", True)]
+    assert not drv.fits(args, drv.Run("reach", None, "marvl", 1), estimates)  # renders: ~48 min
+    assert drv.fits(args, drv.Run("fetch-reach", None, "sparse", 1), estimates)  # no guess for its backend
     later = drv.parse_args(
         ["--out", str(tmp_path), "--finish-by", (dt.datetime.now() + dt.timedelta(hours=1)).isoformat()]
     )
     assert drv.fits(later, drv.Run("reach", None, "sparse", 1), estimates)
+    assert not drv.fits(later, drv.Run("panda-reach", None, "marvl", 1), estimates)  # first guess: ~2 h 05 min
     # main(): nothing that fits, so nothing starts, and it says so
     results = tmp_path / "results.csv"
     drv.main(["--out", str(tmp_path), "--results", str(results), "--tasks", "reach", "--modes", "sparse",
               "--seeds", "1", "--finish-by", soon])  # fmt: skip
     assert "1 runs would not finish by" in capsys.readouterr().out
     assert not list(tmp_path.glob("*-s1-*")) and not results.exists()
+
+
+def test_finish_by_counts_the_calibration_a_gated_run_still_needs(tmp_path):
+    drv = load_example("rl_comparison")
+    finished_run(tmp_path, "a", "MARVL-reach-v0", "marvl", 100.0)  # 100k steps of a rendering run: 1,000 s
+    by = (dt.datetime.now() + dt.timedelta(seconds=1100)).isoformat(timespec="seconds")
+    args = drv.parse_args(["--out", str(tmp_path), "--finish-by", by, "--calibration-steps", "20000"])
+    estimates = drv.run_seconds(args)
+    gated, ungated = drv.Run("reach", None, "marvl", 1), drv.Run("reach", None, "clip", 1)
+    assert drv.fits(args, ungated, estimates)  # renders too, but has no threshold to calibrate
+    assert not drv.fits(args, gated, estimates)  # + 2 x 240 s of calibration
+    marker, _ = drv.calibration_command(args, gated)
+    marker.parent.mkdir(parents=True)
+    marker.write_text("done")
+    assert drv.fits(args, gated, estimates)  # calibrated already: the run alone fits
+
+
+def test_two_drivers_merging_into_one_results_file_keep_each_others_rows(tmp_path):
+    """Two lanes of one grid share docs/rl/results.csv: each merge reads the file, adds its runs' rows and
+    replaces it; without the lock one lane's replace drops rows the other just wrote."""
+    import multiprocessing
+
+    drv = load_example("rl_comparison")
+    results = tmp_path / "results.csv"
+    for seed in (0, 1):
+        folder = drv.run_dir(drv.parse_args(["--out", str(tmp_path / "runs")]), drv.Run("reach", None, "dense", seed))
+        folder.mkdir(parents=True)
+        evals = "".join(f"{step},0.5\n" for step in range(0, 200_000, 500))  # a long file: a wide race window
+        (folder / "evals.csv").write_text("step,success_rate\n" + evals)
+    ctx = multiprocessing.get_context("spawn")  # the example module is loaded anew in each child
+    lanes = [ctx.Process(target=_merge_many, args=(str(tmp_path), seed)) for seed in (0, 1)]
+    for lane in lanes:
+        lane.start()
+    for lane in lanes:
+        lane.join(timeout=120)
+        assert lane.exitcode == 0
+    with results.open() as f:
+        seeds = {r["seed"] for r in csv.DictReader(f)}
+    assert seeds == {"0", "1"}
+    assert not results.with_suffix(".csv.tmp").exists()
+
+
+def _merge_many(tmp: str, seed: int) -> None:
+    drv = load_example("rl_comparison")
+    args = drv.parse_args(["--out", f"{tmp}/runs", "--results", f"{tmp}/results.csv", "--tasks", "reach",
+                           "--modes", "dense", "--seeds", str(seed)])  # fmt: skip
+    for _ in range(15):
+        drv.merge_results(args, drv.grid(args))
 
 
 def test_finish_by_refuses_an_unreadable_time():
