@@ -1,15 +1,17 @@
-"""PyBullet's renderers for Panda-Gym, side by side in one run: Tiny (CPU) vs the eglRenderer plugin (not a test).
+"""PyBullet's renderers for Panda-Gym, side by side in one run: Tiny (CPU), Tiny without its shadow pass, and the
+eglRenderer plugin (not a test).
 
-    python bench/bench_panda_render.py [--task panda-push] [--frames 30] [--sheet docs/panda-render-tiny-vs-egl.png]
+    python bench/bench_panda_render.py [--task panda-push] [--frames 30] [--sheet docs/panda-renderers.png]
                                        [--fidelity]
 
-1. ms/frame of ``PandaAdapter.render()`` at 224 and 64 px, both renderers, in alternating blocks on the same
-   machine so load hits both alike; prints the Tiny/EGL ratio.
-2. ``--sheet``: for every Panda task the same state (seed 0, 12 scripted-expert steps) rendered by both, with
-   the amplified |difference|, and the mean abs pixel difference per task at 224 and 64 px.
-3. ``--fidelity``: with the ``mini`` backbone (torch), cosine of the EGL frame's embedding with the Tiny frame's,
-   and each one's cosine with the shipped (Tiny) final goal image, per task.
-Only one EGL simulator may be live per process (see marvl_envs/sim/panda.py), so the EGL adapter is the only one.
+1. ms/frame of ``PandaAdapter.render()`` at 224 and 64 px, every renderer, in alternating blocks on the same
+   machine so load hits all alike; prints the Tiny/EGL and Tiny/no-shadow ratios.
+2. ``--sheet``: for every Panda task the same state (seed 0, 12 scripted-expert steps) rendered by each, with
+   the |difference| to Tiny, and the mean abs pixel difference per task at 224 and 64 px.
+3. ``--fidelity``: with the ``mini`` backbone (torch), cosine of the EGL and no-shadow frames' embeddings with the
+   Tiny frame's, and each one's cosine with the shipped (Tiny) final goal image, per task.
+Only one EGL simulator may be live per process (see marvl_envs/sim/panda.py), so the EGL adapter is the only one
+(the other two are Tiny simulators).
 """
 
 from __future__ import annotations
@@ -29,6 +31,8 @@ from marvl_envs.sim.panda import PandaAdapter
 REG = catalog.registry()
 PANDA_TASKS = [t for t, s in REG.tasks.items() if REG.suites[s.suite].backend == "panda"]
 STATE_STEPS = 12  # the compared state: far enough into the expert's motion that the arm has moved
+RENDERERS = ("tiny", "tiny-noshadow", "egl")
+NOSHADOW_GAIN = 8  # the no-shadow difference is a few levels: amplified on the sheet to be seen
 
 
 def adapter(task: str, renderer: str, size: int) -> PandaAdapter:
@@ -37,8 +41,8 @@ def adapter(task: str, renderer: str, size: int) -> PandaAdapter:
 
 
 def same_state(task: str, size: int) -> dict[str, np.ndarray]:
-    """Frames of one state by both renderers: two simulators driven by the same seed and actions."""
-    sims = {r: adapter(task, r, size) for r in ("tiny", "egl")}
+    """Frames of one state by every renderer: simulators driven by the same seed and actions."""
+    sims = {r: adapter(task, r, size) for r in RENDERERS}
     try:
         obs = {r: a.reset(0, fresh=True)[0] for r, a in sims.items()}
         start = sims["tiny"].render()
@@ -47,7 +51,7 @@ def same_state(task: str, size: int) -> dict[str, np.ndarray]:
             action = oracle()
             obs = {r: a.step(action)[0] for r, a in sims.items()}
         # PyBullet is deterministic: the same seed and actions give the same state in both simulators
-        assert np.array_equal(obs["tiny"], obs["egl"]), f"{task}: the two simulators diverged"
+        assert all(np.array_equal(obs["tiny"], o) for o in obs.values()), f"{task}: the simulators diverged"
         if sims["egl"].renderer != "egl":
             raise SystemExit("the eglRenderer plugin did not load here (see the warning above)")
         return {**{r: a.render() for r, a in sims.items()}, "tiny-start": start}
@@ -59,7 +63,7 @@ def same_state(task: str, size: int) -> dict[str, np.ndarray]:
 def bench_ms(task: str, frames: int, rounds: int) -> dict[tuple[str, int], float]:
     out = {}
     for size in (224, 64):
-        sims = {r: adapter(task, r, size) for r in ("tiny", "egl")}
+        sims = {r: adapter(task, r, size) for r in RENDERERS}
         for a in sims.values():
             a.reset(0, fresh=True)
             a.render()
@@ -76,13 +80,16 @@ def bench_ms(task: str, frames: int, rounds: int) -> dict[tuple[str, int], float
     return out
 
 
-def sheet(frames: dict[str, dict[str, np.ndarray]], mad: dict[str, dict[int, float]], out: Path) -> None:
+def sheet(frames: dict[str, dict[str, np.ndarray]], mad: dict[str, dict[str, dict[int, float]]], out: Path) -> None:
     from marvl_envs.plotting import subplots
 
-    fig, axes = subplots(len(frames), 3, figsize=(7.5, 2.6 * len(frames)), squeeze=False)
-    for row, (task, pair) in enumerate(frames.items()):
-        diff = np.abs(pair["tiny"].astype(int) - pair["egl"]).max(axis=2)
-        panels = [(pair["tiny"], "Tiny (default)"), (pair["egl"], "EGL"), (diff, "|Tiny - EGL| (max over RGB)")]
+    fig, axes = subplots(len(frames), 5, figsize=(12.5, 2.6 * len(frames)), squeeze=False)
+    for row, (task, shot) in enumerate(frames.items()):
+        egl_diff = np.abs(shot["tiny"].astype(int) - shot["egl"]).max(axis=2)
+        flat_diff = np.abs(shot["tiny"].astype(int) - shot["tiny-noshadow"]).max(axis=2) * NOSHADOW_GAIN
+        panels = [(shot["tiny"], "Tiny (default)"), (shot["tiny-noshadow"], "Tiny, no shadow pass"),
+                  (flat_diff, f"|Tiny - no shadow| x{NOSHADOW_GAIN}"), (shot["egl"], "EGL"),
+                  (egl_diff, "|Tiny - EGL|")]  # fmt: skip
         for col, (img, title) in enumerate(panels):
             ax = axes[row][col]
             ax.imshow(img, cmap="magma", vmin=0, vmax=255) if img.ndim == 2 else ax.imshow(img)
@@ -91,8 +98,10 @@ def sheet(frames: dict[str, dict[str, np.ndarray]], mad: dict[str, dict[int, flo
             if row == 0:
                 ax.set_title(title, fontsize=9)
         axes[row][0].set_ylabel(task, fontsize=9)
-        axes[row][2].set_xlabel(f"mean abs diff {mad[task][224]:.1f} (224 px), {mad[task][64]:.1f} (64 px)", fontsize=7)
-    fig.suptitle(f"Panda-Gym, camera front, seed 0 after {STATE_STEPS} expert steps: Tiny vs EGL", fontsize=10)
+        for col, r in ((2, "tiny-noshadow"), (4, "egl")):
+            m = mad[r][task]
+            axes[row][col].set_xlabel(f"mean abs diff {m[224]:.1f} (224 px), {m[64]:.1f} (64 px)", fontsize=7)
+    fig.suptitle(f"Panda-Gym, camera front, seed 0 after {STATE_STEPS} expert steps: PyBullet's renderers", fontsize=10)
     fig.tight_layout()
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=80)
@@ -105,13 +114,16 @@ def fidelity(enc: Any, frames: dict[str, dict[str, np.ndarray]]) -> None:
         "\nmini embeddings (cosine), 64 px frames; goal = the shipped (Tiny) final goal image of the front camera;"
         f"\ntiny(0)~tiny: the same renderer {STATE_STEPS} expert steps apart, for scale"
     )
-    print(f"{'task':<20} {'egl~tiny':>9} {'tiny(0)~tiny':>13} {'tiny~goal':>10} {'egl~goal':>9}")
-    for task, pair in frames.items():
+    head = ("egl~tiny", "noshadow~tiny", "tiny(0)~tiny", "tiny~goal", "egl~goal", "noshadow~goal")
+    print(f"{'task':<20} " + " ".join(f"{h:>13}" for h in head))
+    for task, shot in frames.items():
         goal = load_fixed_goals(REG.tasks[task], REG.camera(task, None)).stages[-1]
-        e_tiny, e_egl, e_start = enc.encode_images(np.stack([pair["tiny"], pair["egl"], pair["tiny-start"]]))
+        e_tiny, e_egl, e_flat, e_start = enc.encode_images(
+            np.stack([shot["tiny"], shot["egl"], shot["tiny-noshadow"], shot["tiny-start"]])
+        )
         e_goal = enc.encode_images(goal[None])[0]
-        cosines = (e_egl @ e_tiny, e_start @ e_tiny, e_tiny @ e_goal, e_egl @ e_goal)
-        print(f"{task:<20} {cosines[0]:9.3f} {cosines[1]:13.3f} {cosines[2]:10.3f} {cosines[3]:9.3f}")
+        cosines = (e_egl @ e_tiny, e_flat @ e_tiny, e_start @ e_tiny, e_tiny @ e_goal, e_egl @ e_goal, e_flat @ e_goal)
+        print(f"{task:<20} " + " ".join(f"{c:13.3f}" for c in cosines))
 
 
 def main() -> None:
@@ -119,7 +131,7 @@ def main() -> None:
     parser.add_argument("--task", default="panda-push")
     parser.add_argument("--frames", type=int, default=10, help="frames per timed block")
     parser.add_argument("--rounds", type=int, default=5, help="alternating blocks per renderer and size")
-    parser.add_argument("--sheet", type=Path, help="write the Tiny-vs-EGL camera sheet of every Panda task here")
+    parser.add_argument("--sheet", type=Path, help="write the renderers' camera sheet of every Panda task here")
     parser.add_argument("--fidelity", action="store_true", help="cosines under the mini backbone (needs torch)")
     args = parser.parse_args()
     enc = None
@@ -133,23 +145,27 @@ def main() -> None:
 
     ms = bench_ms(args.task, args.frames, args.rounds)
     print(f"\n{args.task}, camera front, PandaAdapter.render() ms/frame (median of {args.rounds} blocks)")
-    print(f"{'size':>5} {'tiny':>8} {'egl':>8} {'tiny/egl':>9}")
+    print(f"{'size':>5} {'tiny':>8} {'noshadow':>9} {'egl':>8} {'tiny/noshadow':>14} {'tiny/egl':>9}")
     for size in (224, 64):
-        tiny, egl = ms[("tiny", size)], ms[("egl", size)]
-        print(f"{size:>5} {tiny:8.1f} {egl:8.1f} {tiny / egl:9.2f}")
+        tiny, flat, egl = (ms[(r, size)] for r in RENDERERS)
+        print(f"{size:>5} {tiny:8.1f} {flat:9.1f} {egl:8.1f} {tiny / flat:14.2f} {tiny / egl:9.2f}")
 
     if args.sheet or args.fidelity:
         frames = {t: same_state(t, 224) for t in PANDA_TASKS}
         small = {t: same_state(t, 64) for t in PANDA_TASKS}
         mad = {
-            t: {
-                s: float(np.abs(f["tiny"].astype(int) - f["egl"]).mean()) for s, f in ((224, frames[t]), (64, small[t]))
+            r: {
+                t: {
+                    s: float(np.abs(f["tiny"].astype(int) - f[r]).mean()) for s, f in ((224, frames[t]), (64, small[t]))
+                }
+                for t in PANDA_TASKS
             }
-            for t in PANDA_TASKS
+            for r in ("tiny-noshadow", "egl")
         }
-        print("\nmean abs pixel difference Tiny vs EGL (0..255), same state")
+        print("\nmean abs pixel difference to Tiny (0..255), same state")
         for t in PANDA_TASKS:
-            print(f"{t:<20} 224 px {mad[t][224]:5.1f}   64 px {mad[t][64]:5.1f}")
+            cells = "   ".join(f"{r} 224 px {mad[r][t][224]:5.1f}, 64 px {mad[r][t][64]:5.1f}" for r in mad)
+            print(f"{t:<20} {cells}")
         if args.sheet:
             sheet(frames, mad, args.sheet)
             print(f"wrote {args.sheet}")

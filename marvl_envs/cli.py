@@ -14,6 +14,7 @@ from pathlib import Path
 
 from marvl_envs import catalog
 from marvl_envs.errors import MarvlError, unknown_choice
+from marvl_envs.sim import PYBULLET_RENDERERS
 from marvl_envs.specs import RENDER_QUALITIES
 
 
@@ -146,6 +147,7 @@ def cmd_eval_reward(args: argparse.Namespace) -> int:
     result = evaluate_reward(
         args.backbone, tasks, args.cameras, args.seeds, args.out, calibration_steps=args.calibration_steps,
         held_out_cameras=args.held_out_cameras, image_size=args.image_size, render_quality=args.render_quality,
+        pybullet_renderer=args.pybullet_renderer,
     )  # fmt: skip
     print(summary_table(result))
     print(f"wrote {args.out / 'eval.json'} and figures under {args.out}")
@@ -333,6 +335,9 @@ def build_parser() -> argparse.ArgumentParser:
     )  # fmt: skip
     p.add_argument(
         "--render-quality", choices=RENDER_QUALITIES, help="the envs' render_quality (default: fast; MuJoCo suites)"
+    )
+    p.add_argument(
+        "--pybullet-renderer", choices=PYBULLET_RENDERERS, help="the envs' pybullet_renderer (default: tiny; Panda)"
     )
     p.add_argument("--out", type=Path, default=Path("marvl-eval"))
     p.set_defaults(func=cmd_eval_reward)

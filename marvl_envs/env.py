@@ -146,7 +146,8 @@ class MarvlEnv(gym.Env):
             default, the paper's protocol: see :func:`resolve_layout`), ``episode`` otherwise.
         layout_seed: the seed of a fixed layout (implies ``layout="fixed"``): a training env and its
             evaluation env given the same ``layout_seed`` see the same task whatever their reset seeds.
-        pybullet_renderer: Panda: ``"tiny"`` (default, from the registry) or ``"egl"`` (README "Render quality").
+        pybullet_renderer: Panda: ``"tiny"`` (default, from the registry), ``"tiny-noshadow"`` (Tiny without
+            its shadow pass, ~1.9x cheaper frames) or ``"egl"`` (README "Render quality").
         terminate_on_success: end the episode at the first successful step (default False: the
             backend's episode length, as Meta-World's benchmark protocol does).
         invalid_action: non-finite actions always raise; out-of-range actions are clipped to the

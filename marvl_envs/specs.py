@@ -68,7 +68,7 @@ class SuiteSpec:
     render_quality: str
     baseline: str
     max_episode_steps: int | None = None  # None: the backend's own episode length
-    pybullet_renderer: str = "tiny"  # PyBullet suites: tiny | egl
+    pybullet_renderer: str = "tiny"  # PyBullet suites: tiny | tiny-noshadow | egl
     source: str = ""
 
 

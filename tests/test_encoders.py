@@ -371,3 +371,20 @@ def test_docstring_examples():
     for mod in (pkg, spec_mod):
         res = doctest.testmod(mod, extraglobs={"np": np})
         assert res.failed == 0 and res.attempted > 0
+
+
+def test_resizing_a_frozen_frame_neither_warns_nor_shares_its_memory():
+    import warnings
+
+    from marvl_envs.encoders.resize import resize_uint8
+
+    frame = np.random.default_rng(0).integers(0, 255, (1, 64, 64, 3), dtype=np.uint8)
+    frame.flags.writeable = False  # as the cached goal images are
+    before = frame.copy()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # torch's "not writable" UserWarning would fail here
+        same, smaller = resize_uint8(frame, 64), resize_uint8(frame, 32)
+    assert smaller.shape == (1, 3, 32, 32)
+    assert np.array_equal(same.permute(0, 2, 3, 1).numpy(), frame)
+    same += 1  # a caller's in-place change must not reach the frozen frame
+    assert np.array_equal(frame, before)

@@ -1,7 +1,7 @@
 """PyBullet renderers for Panda-Gym: Tiny (default) and the eglRenderer plugin, real pybullet throughout.
 
 Frames are upright uint8 of the asked size with either renderer, EGL shows the same scene as Tiny within a
-stated tolerance (it is not the same picture: bench/bench_panda_render.py, docs/panda-render-tiny-vs-egl.png),
+stated tolerance (it is not the same picture: bench/bench_panda_render.py, docs/panda-renderers.png),
 envs rendered interleaved keep their own frames, a second live EGL simulator is refused instead of blanking
 both, and making a Panda env prints nothing (PyBullet's ``argv[0]=...`` lines are silenced at the fd level).
 """

@@ -18,7 +18,13 @@ def resize_uint8(frames: np.ndarray | torch.Tensor, size: int) -> torch.Tensor:
     (~0.1 ms per 224 px frame on one core, ~25x the float path), and its output is exactly what the
     data collector stores, so training and inference see bit-identical inputs.
     """
-    t = torch.as_tensor(np.ascontiguousarray(frames)) if isinstance(frames, np.ndarray) else frames
+    if isinstance(frames, np.ndarray):
+        array = np.ascontiguousarray(frames)
+        # torch warns on a read-only array (cached goal images are frozen); nothing here writes to it, but the
+        # same-size path returns a tensor a caller may modify, so a frozen array is copied, never shared
+        t = torch.as_tensor(array if array.flags.writeable else array.copy())
+    else:
+        t = frames
     x = t.permute(0, 3, 1, 2)  # a channels-last view, no copy
     if x.shape[-2:] == (size, size):
         return x.contiguous()

@@ -6,8 +6,11 @@ with ``observation="dict"``.
 
 Renderers (``renderer``; README "Render quality" has the measurements):
 
-- ``tiny`` (default): PyBullet's CPU rasteriser. The shipped goal images and the ``mini`` backbone's
-  training frames are Tiny pictures.
+- ``tiny`` (default): PyBullet's CPU rasteriser, as panda-gym calls it (with its shadow pass). The shipped
+  goal images and the ``mini`` backbone's training frames are Tiny pictures.
+- ``tiny-noshadow``: the same camera and rasteriser without the shadow pass, which is half of a Tiny frame's
+  cost (a second rasterisation of the scene into a shadow map); the arm's and objects' shadows on the table
+  go, everything else is the same picture.
 - ``egl``: PyBullet's ``eglRenderer`` plugin, OpenGL through EGL (Mesa llvmpipe on a CPU machine, the GPU
   where there is one). Not the same picture: shadows, specular light, a blue-grey sky instead of white and a
   translucent target. Its GL renderer keeps shader state in process globals, so a second live EGL simulator
@@ -136,6 +139,33 @@ def _build_env(make: Callable[[], Any], egl: bool) -> tuple[Any, str]:
     return env, "tiny"
 
 
+def tiny_frame(client: Any, camera: CameraSpec, width: int, height: int, shadow: bool) -> np.ndarray:
+    """An RGB frame the way panda-gym's ``PyBullet.render`` draws it (the same view and projection matrices
+    and renderer flag), with the shadow pass on or off; panda-gym's own call always has it on. No
+    segmentation mask: nothing here reads it."""
+    import pybullet
+
+    view = client.computeViewMatrixFromYawPitchRoll(
+        cameraTargetPosition=np.asarray(camera.target),
+        distance=camera.distance,
+        yaw=camera.yaw,
+        pitch=camera.pitch,
+        roll=camera.roll,
+        upAxisIndex=2,
+    )
+    projection = client.computeProjectionMatrixFOV(fov=60, aspect=float(width) / height, nearVal=0.1, farVal=100.0)
+    _, _, rgba, _, _ = client.getCameraImage(
+        width=width,
+        height=height,
+        viewMatrix=view,
+        projectionMatrix=projection,
+        shadow=shadow,
+        renderer=pybullet.ER_BULLET_HARDWARE_OPENGL,
+        flags=pybullet.ER_NO_SEGMENTATION_MASK,
+    )
+    return np.asarray(rgba, dtype=np.uint8).reshape(height, width, 4)[..., :3]
+
+
 class PandaAdapter(SimAdapter):
     @classmethod
     def build(
@@ -195,7 +225,7 @@ class PandaAdapter(SimAdapter):
         # panda-gym's "Tiny" is its DIRECT (headless) connection; it renders with ER_BULLET_HARDWARE_OPENGL,
         # which a DIRECT client draws with Tiny unless the eglRenderer plugin is loaded on it. make_panda_env
         # also repairs flip (its texture is missing from the panda-gym 3.0.7 wheel; its goal ignores reset(seed=)).
-        env, self.renderer = _build_env(
+        env, in_effect = _build_env(
             lambda: (
                 make_panda_env(
                     self.panda_task, render_mode="rgb_array", renderer="Tiny", render_width=width, render_height=height
@@ -203,6 +233,7 @@ class PandaAdapter(SimAdapter):
             ),
             egl,
         )
+        self.renderer = self.requested_renderer if in_effect == "tiny" and not egl else in_effect
         if self.renderer == "egl":
             _egl_owner[:] = [weakref.ref(self)]
             # the plugin draws its first two frames of a new simulator without shadows (its shadow map is not
@@ -270,15 +301,18 @@ class PandaAdapter(SimAdapter):
         if camera.kind != "orbit":
             raise ValueError(f"camera {camera.name!r}: Panda-Gym cameras are orbits (target/distance/yaw/pitch)")
         height, width = self.image_size
-        frame = self.env.sim.render(
-            width=width,
-            height=height,
-            target_position=np.asarray(camera.target),
-            distance=camera.distance,
-            yaw=camera.yaw,
-            pitch=camera.pitch,
-            roll=camera.roll,
-        )
+        if self.renderer == "tiny-noshadow":
+            frame = tiny_frame(self.env.sim.physics_client, camera, width, height, shadow=False)
+        else:
+            frame = self.env.sim.render(
+                width=width,
+                height=height,
+                target_position=np.asarray(camera.target),
+                distance=camera.distance,
+                yaw=camera.yaw,
+                pitch=camera.pitch,
+                roll=camera.roll,
+            )
         return rotate_upright(np.ascontiguousarray(frame[..., :3], dtype=np.uint8), camera.rotate)
 
     def get_state(self) -> dict[str, Any]:

@@ -78,6 +78,7 @@ def evaluate_reward(
     device: str | None = None,
     image_size: int | str | None = None,
     render_quality: str | None = None,
+    pybullet_renderer: str | None = None,
     figures: bool = True,
     progress: bool = True,
 ) -> dict[str, Any]:
@@ -95,6 +96,7 @@ def evaluate_reward(
             ``"auto"``: the frame an RL env with this backbone renders (``image_size="auto"``: twice the
             encoder's input, up to the suite's; 128 px for ``mini``). Each task's ``frame_size`` says which.
         render_quality: the envs' ``render_quality`` (default: the env default, ``fast``); MuJoCo suites only.
+        pybullet_renderer: the envs' ``pybullet_renderer`` (default: the suite's, ``tiny``); PyBullet suites only.
         figures: write the PNGs (eval.json is always written).
 
     Returns the dict written to ``out_dir/eval.json``.
@@ -106,6 +108,7 @@ def evaluate_reward(
     from marvl_envs.env import check_image_size
     from marvl_envs.errors import MarvlError, unknown_choice
     from marvl_envs.reward.modes import MODES, resolve_params
+    from marvl_envs.sim import SimOptions, backend
     from marvl_envs.training.evaluation.harness import evaluate_task, separability
     from marvl_envs.training.evaluation.report import summarise, versions, write_json
 
@@ -121,6 +124,9 @@ def evaluate_reward(
     if not tasks or not seeds:
         raise MarvlError("evaluate_reward needs at least one task and one seed")
     check_image_size(image_size)  # before the encoder loads
+    for t in tasks:  # every task's options too: a refusal after the first tasks ran would lose their work
+        backend(reg.suites[reg.tasks[t].suite].backend).check_options(SimOptions(pybullet_renderer=pybullet_renderer))
+        backend(reg.suites[reg.tasks[t].suite].backend).check_render_quality(render_quality)
     if any(calibration_seed <= s < calibration_seed + calibration_steps for s in seeds):
         raise MarvlError(f"calibration seeds from {calibration_seed} overlap the evaluated seeds {list(seeds)}")
     spec = resolve_backbone(backbone)
@@ -153,6 +159,7 @@ def evaluate_reward(
                     calibration_episode_steps,
                     image_size,
                     render_quality,
+                    pybullet_renderer,
                 )
             outer.update()
     all_cameras = list(dict.fromkeys(c for cams in task_cameras.values() for c in cams))
@@ -173,6 +180,7 @@ def evaluate_reward(
         "random_steps": random_steps,
         "image_size": image_size,
         "render_quality": render_quality,
+        "pybullet_renderer": pybullet_renderer,
         "switch_every": switch_every,
         "definitions": _definitions(),
         "versions": versions(),

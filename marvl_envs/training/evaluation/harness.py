@@ -77,6 +77,7 @@ def evaluate_task(
     calibration_episode_steps: int | None = None,
     image_size: int | str | None = None,
     render_quality: str | None = None,
+    pybullet_renderer: str | None = None,
 ) -> dict[str, Any]:
     """Every metric of one task over ``cameras`` x ``seeds``; also the first seed's curves (``traces``)."""
     from marvl_envs.env import MarvlEnv, check_image_size, resolve_image_size
@@ -85,7 +86,10 @@ def evaluate_task(
     size = check_image_size(image_size)  # None: the suite's
     if image_size == "auto":  # the frame an RL env with this encoder renders (MarvlEnv's image_size="auto")
         size = resolve_image_size(None, reg.suites[reg.tasks[task].suite].image_size, encoder)
-    env = MarvlEnv(task, reward="sparse", image_size=size, render_quality=render_quality)  # None: the suite's
+    # None: the suite's
+    env = MarvlEnv(
+        task, reward="sparse", image_size=size, render_quality=render_quality, pybullet_renderer=pybullet_renderer
+    )
     try:
         specs = {c: reg.camera(task, c) for c in cameras}
         every_cam = {c: reg.camera(task, c) for c in dict.fromkeys([*cameras, *switch_cameras])}
