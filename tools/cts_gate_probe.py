@@ -80,6 +80,8 @@ def probe_task(task: str, encoder: Any, args: argparse.Namespace, bar: tqdm) -> 
     finally:
         env.close()
     n_stages = len(theta)
+    # each oracle episode through the pipeline once (its stages and ungated scores), read by every stage below
+    curves = [reward.curve("marvl", ep.sequence(camera.name), fresh=True) for ep in oracle]
     stages: list[dict[str, Any]] = []
     for k in range(n_stages):
         rows: dict[str, Any] = {"stage": k, "text": spec.stages[k].text if k < len(spec.stages) else None}
@@ -87,8 +89,7 @@ def probe_task(task: str, encoder: Any, args: argparse.Namespace, bar: tqdm) -> 
         rows["random_score_p50"] = float(np.median(rand[:, k]))
         enter, leave, steps_in = [], [], []
         gated: dict[float, list[np.ndarray]] = {kp: [] for kp in args.kappas}
-        for ep in oracle:
-            curve = reward.curve("marvl", ep.sequence(camera.name), fresh=True)
+        for ep, curve in zip(oracle, curves, strict=True):
             first_success = int(np.argmax(ep.success)) if ep.success.any() else len(ep.success)
             inside = np.flatnonzero((curve.stage == k) & (np.arange(len(curve.stage)) <= first_success))
             if inside.size == 0:
