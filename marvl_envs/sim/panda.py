@@ -9,8 +9,8 @@ Renderers (``renderer``; README "Render quality" has the measurements):
 - ``tiny`` (default): PyBullet's CPU rasteriser, as panda-gym calls it (with its shadow pass). The shipped
   goal images and the ``mini`` backbone's training frames are Tiny pictures.
 - ``tiny-noshadow``: the same camera and rasteriser without the shadow pass, which is half of a Tiny frame's
-  cost (a second rasterisation of the scene into a shadow map); the arm's and objects' shadows on the table
-  go, everything else is the same picture.
+  cost (a second rasterisation of the scene into a shadow map). In these scenes all the pass does is darken
+  the lit tabletop by a few levels, so that is the only difference (docs/panda-renderers.png).
 - ``egl``: PyBullet's ``eglRenderer`` plugin, OpenGL through EGL (Mesa llvmpipe on a CPU machine, the GPU
   where there is one). Not the same picture: shadows, specular light, a blue-grey sky instead of white and a
   translucent target. Its GL renderer keeps shader state in process globals, so a second live EGL simulator
