@@ -233,7 +233,7 @@ class PandaAdapter(SimAdapter):
             ),
             egl,
         )
-        self.renderer = self.requested_renderer if in_effect == "tiny" and not egl else in_effect
+        self.renderer = in_effect if egl else self.requested_renderer  # EGL may fall back to Tiny
         if self.renderer == "egl":
             _egl_owner[:] = [weakref.ref(self)]
             # the plugin draws its first two frames of a new simulator without shadows (its shadow map is not

@@ -125,8 +125,9 @@ def evaluate_reward(
         raise MarvlError("evaluate_reward needs at least one task and one seed")
     check_image_size(image_size)  # before the encoder loads
     for t in tasks:  # every task's options too: a refusal after the first tasks ran would lose their work
-        backend(reg.suites[reg.tasks[t].suite].backend).check_options(SimOptions(pybullet_renderer=pybullet_renderer))
-        backend(reg.suites[reg.tasks[t].suite].backend).check_render_quality(render_quality)
+        sim_backend = backend(reg.suites[reg.tasks[t].suite].backend)
+        sim_backend.check_options(SimOptions(pybullet_renderer=pybullet_renderer))
+        sim_backend.check_render_quality(render_quality)
     if any(calibration_seed <= s < calibration_seed + calibration_steps for s in seeds):
         raise MarvlError(f"calibration seeds from {calibration_seed} overlap the evaluated seeds {list(seeds)}")
     spec = resolve_backbone(backbone)
