@@ -1,6 +1,7 @@
 """Figure + table of the RL comparison from docs/rl/results.csv (written by examples/rl_comparison.py).
 
     python examples/plot_rl.py [--results docs/rl/results.csv] [--out docs/rl/success.png] [--steps 100000]
+                               [--readme README.md]
 
 One panel per task (and camera variant), one colour per reward mode: mean success rate over the seeds that
 reached the budget (over every seed while none has) with a 95% bootstrap band over seeds. Prints a markdown
@@ -9,13 +10,17 @@ success (mean over those seeds at the last step they all reached), the mean over
 evaluation episode on a fixed layout makes a single point 0 or 1), the first evaluation step where the
 mean reaches 0.5, and how many seeds ever succeeded and in how many of their evaluations (with one episode per
 point, a seed that succeeds once and loses it again shows only here). A second table (per-seed.md) gives each
-run in words: when it first succeeded, in how many evaluations, and its last point.
+run in words: when it first succeeded, in how many evaluations, and its last point. With --readme, both
+tables also replace the README's copies between the marker lines ``<!-- rl-table -->`` / ``<!-- /rl-table -->``
+and ``<!-- rl-per-seed -->`` / ``<!-- /rl-per-seed -->``, so the README never shows a table older than the CSV.
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
+import os
+import re
 from collections import defaultdict
 from pathlib import Path
 from typing import Any
@@ -126,6 +131,41 @@ def per_seed_table(runs: dict[tuple[str, str], dict[str, dict[int, dict[int, flo
     return lines
 
 
+def summary_table(runs: dict[tuple[str, str], dict[str, dict[int, dict[int, float]]]], budget: int) -> list[str]:
+    """Markdown: one :func:`table_row` per (task, camera) panel and mode, in the figure's order."""
+    lines = [
+        f"| task | mode | seeds (at budget) | final success | last {LATE_POINTS} evaluations | steps to 50% "
+        "| seeds that succeeded; successful evaluations |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for key in panel_order(runs):
+        for mode in sorted(runs[key], key=mode_rank):
+            row = table_row(label(*key), mode, runs[key][mode], budget)
+            if row is not None:
+                lines.append(row)
+    return lines
+
+
+def fill_readme(path: Path, blocks: dict[str, str]) -> None:
+    """Replace what stands between ``<!-- name -->`` and ``<!-- /name -->`` with ``blocks[name]``, for every
+    name; nothing is written unless every block is found (a missing marker names itself and what to add)."""
+    text = path.read_text()
+    for name, body in blocks.items():
+        pattern = re.compile(rf"(^<!-- {re.escape(name)} -->\n).*?(^<!-- /{re.escape(name)} -->$)", re.M | re.S)
+        if len(pattern.findall(text)) != 1:
+            raise SystemExit(
+                f"{path} needs exactly one block between the lines '<!-- {name} -->' and '<!-- /{name} -->' "
+                "(each on its own line) where the table goes; nothing was written"
+            )
+        # blank lines around the table: Markdown starts a table only after the comment's HTML block has ended
+        match = pattern.search(text)
+        assert match is not None  # counted above
+        text = f"{text[: match.end(1)]}\n{body.strip()}\n\n{text[match.start(2) :]}"
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)  # the README is whole or untouched, never half-written
+
+
 def bootstrap_band(values: np.ndarray, n: int = 2000, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """95% bootstrap interval of the mean over seeds (rows), per column."""
     rng = np.random.default_rng(seed)
@@ -147,6 +187,7 @@ def main() -> None:
         "--title", default="sbx SAC (paper settings), backbone mini, Meta-World goal hidden (one layout per seed)"
     )
     parser.add_argument("--algo", help="plot this learner's rows (the algo column, e.g. sbx-sac) if several")
+    parser.add_argument("--readme", type=Path, help="also replace the two tables' marked copies in this file")
     args = parser.parse_args()
     if not args.results.exists():
         raise SystemExit(f"no results at {args.results}; run examples/rl_comparison.py first")
@@ -155,11 +196,6 @@ def main() -> None:
     cols = min(4, len(panels))
     rows_n = -(-len(panels) // cols)
     fig, axes = subplots(rows_n, cols, figsize=(4.2 * cols, 3.2 * rows_n), squeeze=False)
-    table = [
-        f"| task | mode | seeds (at budget) | final success | last {LATE_POINTS} evaluations | steps to 50% "
-        "| seeds that succeeded; successful evaluations |",
-        "|---|---|---|---|---|---|---|",
-    ]
     for ax, key in zip(axes.flat, panels, strict=False):
         by_mode = runs[key]
         for mode in sorted(by_mode, key=mode_rank):
@@ -171,8 +207,6 @@ def main() -> None:
             colour = COLOURS.get(mode)
             ax.plot(steps, mean, color=colour, label=f"{mode} ({len(values)})")
             ax.fill_between(steps, lo, hi, color=colour, alpha=0.2)
-            row = table_row(label(*key), mode, by_mode[mode], args.steps)
-            table.append(row or "")
         ax.set_title(label(*key), fontsize=9)
         ax.set_xlabel("env steps")
         # 1 evaluation episode on a fixed layout (every episode is the same), 10 on per-episode layouts
@@ -185,12 +219,15 @@ def main() -> None:
     fig.tight_layout()
     args.out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(args.out, dpi=110)
-    text = "\n".join(table)
+    text = "\n".join(summary_table(runs, args.steps))
     (args.out.parent / "table.md").write_text(text + "\n")
     per_seed = "\n".join(per_seed_table(runs, args.steps))
     (args.out.parent / "per-seed.md").write_text(per_seed + "\n")
     print(text, per_seed, sep="\n\n")
     print(f"wrote {args.out}, {args.out.parent / 'table.md'} and {args.out.parent / 'per-seed.md'}")
+    if args.readme is not None:
+        fill_readme(args.readme, {"rl-table": text, "rl-per-seed": per_seed})
+        print(f"replaced both tables in {args.readme}")
 
 
 if __name__ == "__main__":

@@ -281,3 +281,34 @@ def test_per_seed_table_says_when_each_run_first_succeeded_and_where_it_ended():
     assert cells[("panda-reach", "0")][1] == "first at 5k; 5 of 6 evaluations; 1 at 25k"
     assert plot.seed_summary({30_000: 1.0}, budget=25_000) == "-"  # nothing up to the budget
     assert plot.seed_summary({0: 0.5}, budget=0) == "first at 0; 1 of 1 evaluations; 0.5 at 0"
+
+
+def test_readme_tables_are_replaced_between_their_markers_and_nothing_else(tmp_path):
+    plot = load_example("plot_rl")
+    readme = tmp_path / "README.md"
+    readme.write_text("intro\n<!-- rl-table -->\n| old |\n<!-- /rl-table -->\nmiddle\n<!-- rl-per-seed -->\n"
+                      "<!-- /rl-per-seed -->\nend\n")  # fmt: skip
+    plot.fill_readme(readme, {"rl-table": "| new |\n|---|", "rl-per-seed": "| seed |"})
+    assert readme.read_text() == ("intro\n<!-- rl-table -->\n\n| new |\n|---|\n\n<!-- /rl-table -->\nmiddle\n"
+                                  "<!-- rl-per-seed -->\n\n| seed |\n\n<!-- /rl-per-seed -->\nend\n")  # fmt: skip
+    plot.fill_readme(readme, {"rl-table": "| newer |"})  # again: the markers stay, only the body changes
+    assert "| new |" not in readme.read_text() and readme.read_text().count("<!-- rl-table -->") == 1
+    # a block without its closing marker: refused by name, and the file is left as it was
+    broken = "<!-- rl-table -->\n| old |\n<!-- rl-per-seed -->\n<!-- /rl-per-seed -->\n"
+    readme.write_text(broken)
+    with pytest.raises(SystemExit, match="<!-- /rl-table -->"):
+        plot.fill_readme(readme, {"rl-per-seed": "| seed |", "rl-table": "| new |"})
+    assert readme.read_text() == broken
+
+
+def test_the_readme_shows_the_tables_of_the_committed_results():
+    # docs/rl/results.csv and the README's copies of its tables change together (plot_rl.py --readme)
+    plot = load_example("plot_rl")
+    runs = plot.read(REPO / "docs" / "rl" / "results.csv")
+    readme = (REPO / "README.md").read_text()
+    for name, lines in (("rl-table", plot.summary_table(runs, 100_000)),
+                        ("rl-per-seed", plot.per_seed_table(runs, 100_000))):  # fmt: skip
+        block = readme.split(f"<!-- {name} -->")[1].split(f"<!-- /{name} -->")[0]
+        assert block.strip() == "\n".join(lines), (
+            f"README's {name} is stale: run examples/plot_rl.py --readme README.md"
+        )
