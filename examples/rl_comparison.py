@@ -2,7 +2,7 @@
 
     python examples/rl_comparison.py                                   # the default grid (README "RL evidence")
     python examples/rl_comparison.py --tasks reach --modes sparse marvl --seeds 0 --steps 20000
-    python examples/plot_rl.py                                         # figure + table from docs/rl/results.csv
+    python examples/plot_rl.py --readme README.md                      # figure + tables from docs/rl/results.csv
 
 Each run is ``examples/train.py`` in its own process with one thread per pool (``--threads 1``), so two
 runs share two cores without oversubscription. A run that finished (``done.json``) is skipped; an
@@ -10,7 +10,8 @@ interrupted one resumes from its last checkpoint (model + replay buffer, written
 Gated modes get their CTS threshold from ``marvl calibrate`` (random actions, ``--calibration-steps``)
 before their first run. After every finished run the evaluation rows of all runs of the grid are merged
 into ``--results`` (columns task, camera, mode, algo, seed, step, success_rate, goal_obs); with
-``--git-commit`` that file is committed, so a session that stops keeps what finished; ``--finish-by`` starts
+``--git-commit`` that file is committed (with, for the default file, the figure and the README's tables that
+``plot_rl.py --readme`` redraws from it), so a session that stops keeps what finished; ``--finish-by`` starts
 only the runs that would finish before the session does.
 """
 
@@ -36,6 +37,7 @@ from marvl_envs.specs import RENDER_QUALITIES
 from marvl_envs.threads import THREAD_VARS
 
 ROOT = Path(__file__).resolve().parent.parent
+DEFAULT_RESULTS = ROOT / "docs" / "rl" / "results.csv"  # the README's figure and tables are drawn from this file
 PAPER_TASKS = ("reach", "button-press-topdown", "window-close", "panda-reach")
 DEFAULT_MODES = ("sparse", "marvl", "dense")
 # outside the work tree, which a new session lays anew; checkpoints and logs live here, results in git
@@ -94,8 +96,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     )  # fmt: skip
     p.add_argument("--parallel", type=int, default=2, help="runs at a time (one core each)")
     p.add_argument("--out", type=Path, default=DEFAULT_RUNS, help=f"run folders (default {DEFAULT_RUNS})")
-    p.add_argument("--results", type=Path, default=ROOT / "docs" / "rl" / "results.csv")
-    p.add_argument("--git-commit", action="store_true", help="commit --results after every finished run")
+    p.add_argument("--results", type=Path, default=DEFAULT_RESULTS)
+    p.add_argument(
+        "--git-commit", action="store_true",
+        help="commit --results after every finished run; for the default file also redraw (plot_rl.py --readme) "
+        "and commit docs/rl's figure and tables and README.md (the whole file: commit your own README edits first)",
+    )  # fmt: skip
     p.add_argument("--dry-run", action="store_true", help="print the grid and exit")
     p.add_argument(
         "--finish-by", type=parse_deadline, metavar="HH:MM|ISO",
@@ -304,10 +310,30 @@ def finished_in_results(args: argparse.Namespace) -> set[tuple[str, ...]]:
         return {row_key(r) for r in csv.DictReader(f) if int(r["step"]) >= args.steps}
 
 
-def git_commit(path: Path, message: str) -> None:
+def redrawn_paths(args: argparse.Namespace) -> list[Path]:
+    """The files that change with ``args.results``: for the default file the figure, both tables and the README
+    (its tables are drawn from this CSV, and a test holds the two equal), redrawn here; any other file alone."""
+    if args.results.resolve() != DEFAULT_RESULTS.resolve():
+        return [args.results]
+    readme = ROOT / "README.md"
+    plot = [
+        sys.executable,
+        str(ROOT / "examples" / "plot_rl.py"),
+        "--results",
+        str(args.results),
+        "--readme",
+        str(readme),
+    ]
+    subprocess.run(plot, cwd=ROOT, check=True, stdout=subprocess.DEVNULL)
+    rl = DEFAULT_RESULTS.parent
+    return [args.results, rl / "success.png", rl / "table.md", rl / "per-seed.md", readme]
+
+
+def git_commit(paths: list[Path], message: str) -> None:
+    names = [str(p) for p in paths]
     for _ in range(5):  # another process may hold the index lock for a moment
-        subprocess.run(["git", "add", str(path)], cwd=ROOT, check=False)
-        done = subprocess.run(["git", "commit", "-q", "-m", message, "--", str(path)], cwd=ROOT, check=False)
+        subprocess.run(["git", "add", *names], cwd=ROOT, check=False)
+        done = subprocess.run(["git", "commit", "-q", "-m", message, "--", *names], cwd=ROOT, check=False)
         if done.returncode == 0:
             return
         time.sleep(3)
@@ -359,7 +385,7 @@ def main(argv: list[str] | None = None) -> None:
             n = merge_results(args, runs)
             print(f"finished {name}; {args.results} has {n} rows", flush=True)
             if args.git_commit:
-                git_commit(args.results, f"RL results: {run.env_id} {run.mode} seed {run.seed} finished")
+                git_commit(redrawn_paths(args), f"RL results: {run.env_id} {run.mode} seed {run.seed} finished")
     if failed:
         raise SystemExit(f"{len(failed)} runs failed: {[run_dir(args, r).name for r in failed]}")
 

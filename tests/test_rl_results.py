@@ -312,3 +312,10 @@ def test_the_readme_shows_the_tables_of_the_committed_results():
         assert block.strip() == "\n".join(lines), (
             f"README's {name} is stale: run examples/plot_rl.py --readme README.md"
         )
+
+
+def test_git_commit_takes_the_readme_along_only_for_the_file_it_is_drawn_from(tmp_path):
+    rl = load_example("rl_comparison")
+    lane = rl.parse_args(["--results", str(tmp_path / "lane.csv")])
+    assert rl.redrawn_paths(lane) == [tmp_path / "lane.csv"]  # a lane's own file: nothing redrawn, README untouched
+    assert rl.parse_args([]).results.resolve() == rl.DEFAULT_RESULTS.resolve() == REPO / "docs/rl/results.csv"
