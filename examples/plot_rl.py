@@ -152,15 +152,15 @@ def fill_readme(path: Path, blocks: dict[str, str]) -> None:
     text = path.read_text()
     for name, body in blocks.items():
         pattern = re.compile(rf"(^<!-- {re.escape(name)} -->\n).*?(^<!-- /{re.escape(name)} -->$)", re.M | re.S)
-        if len(pattern.findall(text)) != 1:
+        matches = list(pattern.finditer(text))
+        if len(matches) != 1:
             raise SystemExit(
                 f"{path} needs exactly one block between the lines '<!-- {name} -->' and '<!-- /{name} -->' "
                 "(each on its own line) where the table goes; nothing was written"
             )
         # blank lines around the table: Markdown starts a table only after the comment's HTML block has ended
-        match = pattern.search(text)
-        assert match is not None  # counted above
-        text = f"{text[: match.end(1)]}\n{body.strip()}\n\n{text[match.start(2) :]}"
+        start, end = matches[0].end(1), matches[0].start(2)
+        text = f"{text[:start]}\n{body.strip()}\n\n{text[end:]}"
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(text)
     os.replace(tmp, path)  # the README is whole or untouched, never half-written
