@@ -164,7 +164,7 @@ def build_model(args: argparse.Namespace, venv: Any) -> Any:
     return cls("MlpPolicy", venv, target_entropy=-act_dim / 2, **common)
 
 
-def make_callbacks(args: argparse.Namespace, run_dir: Path) -> list[Any]:
+def make_callbacks(args: argparse.Namespace, run_dir: Path, wall_before: float = 0.0) -> list[Any]:
     import gymnasium as gym
     import numpy as np
     from stable_baselines3.common.callbacks import BaseCallback
@@ -201,7 +201,8 @@ def make_callbacks(args: argparse.Namespace, run_dir: Path) -> list[Any]:
             if args.goal_observation:
                 options["goal_observation"] = args.goal_observation
             self.eval_env = gym.make(args.env, **options)
-            self.t0 = time.perf_counter()
+            # the run's clock goes on from the checkpoint's, so evals.csv's wall_s is the run's whole time
+            self.t0 = time.perf_counter() - wall_before
             self.next_eval = 0
 
         def _on_training_start(self) -> None:
@@ -301,11 +302,13 @@ def main(argv: list[str] | None = None) -> None:
     (run_dir / "args.json").write_text(json.dumps({k: str(v) for k, v in vars(args).items()}, indent=1))
     venv = make_sb3_vec_env(args.env, n_envs=args.n_envs, seed=args.seed, **env_options(args))
     checkpoint = run_dir / CHECKPOINT_DIR
+    wall_before = 0.0
     if (checkpoint / "state.json").exists():
         state = json.loads((checkpoint / "state.json").read_text())
         model = algorithm_class(args.lib, args.algo).load(checkpoint / "model.zip", env=venv)
         model.load_replay_buffer(checkpoint / "replay_buffer.pkl")
         trim_evals(run_dir / EVALS_FILE, state["steps"])
+        wall_before = float(state.get("wall_s", 0.0))
         print(f"resuming {run_dir} from step {state['steps']}")
     else:
         (run_dir / EVALS_FILE).unlink(missing_ok=True)
@@ -316,7 +319,7 @@ def main(argv: list[str] | None = None) -> None:
     if remaining > 0:
         model.learn(
             total_timesteps=remaining,
-            callback=make_callbacks(args, run_dir),
+            callback=make_callbacks(args, run_dir, wall_before),
             log_interval=args.log_interval,
             reset_num_timesteps=False,
         )
@@ -324,8 +327,12 @@ def main(argv: list[str] | None = None) -> None:
     if model.num_timesteps < args.steps:  # paused (--pause-at): the checkpoint is what the next run resumes
         venv.close()
         return
-    done = {"steps": int(model.num_timesteps), "wall_s_this_part": round(wall, 1),
-            "steps_per_s_this_part": round((model.num_timesteps - start) / max(wall, 1e-9), 2)}  # fmt: skip
+    done = {
+        "steps": int(model.num_timesteps),
+        "wall_s": round(wall_before + wall, 1),  # the whole run's, up to its checkpoints
+        "wall_s_this_part": round(wall, 1),
+        "steps_per_s_this_part": round((model.num_timesteps - start) / max(wall, 1e-9), 2),
+    }
     (run_dir / DONE_FILE).write_text(json.dumps(done))
     shutil.rmtree(checkpoint, ignore_errors=True)  # replay buffers are large; the result is evals.csv
     venv.close()

@@ -50,7 +50,8 @@ def test_train_pauses_at_a_checkpoint_and_resumes_to_the_budget(tmp_path, capsys
     run = tmp_path / "run"
     train.main([*argv, "--pause-at", "200"])
     assert (run / "checkpoint" / "state.json").exists() and not (run / "done.json").exists()
-    assert json.loads((run / "checkpoint" / "state.json").read_text())["steps"] == 200
+    state = json.loads((run / "checkpoint" / "state.json").read_text())
+    assert state["steps"] == 200
     train.main(argv)  # the same command: resumes from the checkpoint
     out = capsys.readouterr().out
     assert "resuming" in out and "from step 200" in out
@@ -60,6 +61,10 @@ def test_train_pauses_at_a_checkpoint_and_resumes_to_the_budget(tmp_path, capsys
         rows = list(csv.DictReader(f))
     assert [int(r["step"]) for r in rows] == [0, 100, 200, 300]  # each evaluation once, none lost or repeated
     assert all(0.0 <= float(r["success_rate"]) <= 1.0 for r in rows)
+    walls = [float(r["wall_s"]) for r in rows]
+    # the clock goes on across the resume: no restart at 0, and the whole run's time in done.json
+    assert walls == sorted(walls) and walls[-1] >= state["wall_s"]
+    assert done["wall_s"] >= max(state["wall_s"], done["wall_s_this_part"])
     assert not (run / "checkpoint").exists()  # the replay buffer is not kept after a finished run
     train.main(argv)  # a finished run is skipped
     assert "skip" in capsys.readouterr().out
