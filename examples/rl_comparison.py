@@ -310,22 +310,25 @@ def finished_in_results(args: argparse.Namespace) -> set[tuple[str, ...]]:
         return {row_key(r) for r in csv.DictReader(f) if int(r["step"]) >= args.steps}
 
 
-def redrawn_paths(args: argparse.Namespace) -> list[Path]:
-    """The files that change with ``args.results``: for the default file the figure, both tables and the README
-    (its tables are drawn from this CSV, and a test holds the two equal), redrawn here; any other file alone."""
-    if args.results.resolve() != DEFAULT_RESULTS.resolve():
+def redrawn_paths(args: argparse.Namespace, root: Path = ROOT) -> list[Path]:
+    """The files that change with ``args.results``: for the default file (``root``'s docs/rl/results.csv) the
+    figure, both tables and the README (its tables are drawn from this CSV, and a test holds the two equal),
+    redrawn here; any other file alone."""
+    rl = root / "docs" / "rl"
+    if args.results.resolve() != (rl / "results.csv").resolve():
         return [args.results]
-    readme = ROOT / "README.md"
+    readme = root / "README.md"
     plot = [
         sys.executable,
         str(ROOT / "examples" / "plot_rl.py"),
         "--results",
         str(args.results),
+        "--out",
+        str(rl / "success.png"),
         "--readme",
         str(readme),
     ]
-    subprocess.run(plot, cwd=ROOT, check=True, stdout=subprocess.DEVNULL)
-    rl = DEFAULT_RESULTS.parent
+    subprocess.run(plot, cwd=root, check=True, stdout=subprocess.DEVNULL)
     return [args.results, rl / "success.png", rl / "table.md", rl / "per-seed.md", readme]
 
 

@@ -6,6 +6,7 @@ import csv
 import datetime as dt
 import importlib.util
 import json
+import shutil
 import sys
 from pathlib import Path
 
@@ -319,3 +320,19 @@ def test_git_commit_takes_the_readme_along_only_for_the_file_it_is_drawn_from(tm
     lane = rl.parse_args(["--results", str(tmp_path / "lane.csv")])
     assert rl.redrawn_paths(lane) == [tmp_path / "lane.csv"]  # a lane's own file: nothing redrawn, README untouched
     assert rl.parse_args([]).results.resolve() == rl.DEFAULT_RESULTS.resolve() == REPO / "docs/rl/results.csv"
+
+
+def test_git_commit_redraws_the_figure_tables_and_readme_for_the_default_results(tmp_path):
+    """The default file's branch, on a copy of the repository's README and results: every path it names is
+    written, and a README table that fell behind the CSV is redrawn from it."""
+    rl = load_example("rl_comparison")
+    (tmp_path / "docs" / "rl").mkdir(parents=True)
+    results = tmp_path / "docs" / "rl" / "results.csv"
+    shutil.copy(REPO / "docs" / "rl" / "results.csv", results)
+    readme = (REPO / "README.md").read_text()
+    table = readme.split("<!-- rl-table -->")[1].split("<!-- /rl-table -->")[0]
+    (tmp_path / "README.md").write_text(readme.replace(table, "\n| a stale table |\n"))
+    paths = rl.redrawn_paths(rl.parse_args(["--results", str(results)]), root=tmp_path)
+    assert paths[0] == results and tmp_path / "README.md" in paths
+    assert all(p.exists() for p in paths)
+    assert (tmp_path / "README.md").read_text() == readme  # the table back as the committed CSV gives it
