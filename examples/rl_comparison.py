@@ -314,8 +314,9 @@ def redrawn_paths(args: argparse.Namespace, root: Path = ROOT) -> list[Path]:
     """The files that change with ``args.results``: for the default file (``root``'s docs/rl/results.csv) the
     figure, both tables and the README (its tables are drawn from this CSV, and a test holds the two equal),
     redrawn here; any other file alone."""
-    rl = root / "docs" / "rl"
-    if args.results.resolve() != (rl / "results.csv").resolve():
+    default = root / DEFAULT_RESULTS.relative_to(ROOT)
+    rl = default.parent
+    if args.results.resolve() != default.resolve():
         return [args.results]
     readme = root / "README.md"
     plot = [
