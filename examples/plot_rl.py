@@ -178,20 +178,28 @@ def label(task: str, camera: str) -> str:
     return task if camera == "default" else f"{task} ({camera})"
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--results", type=Path, default=ROOT / "docs" / "rl" / "results.csv")
-    parser.add_argument("--out", type=Path, default=ROOT / "docs" / "rl" / "success.png")
-    parser.add_argument("--steps", type=int, default=100_000, help="the budget a finished run reaches")
-    parser.add_argument(
-        "--title", default="sbx SAC (paper settings), backbone mini, Meta-World goal hidden (one layout per seed)"
-    )
-    parser.add_argument("--algo", help="plot this learner's rows (the algo column, e.g. sbx-sac) if several")
-    parser.add_argument("--readme", type=Path, help="also replace the two tables' marked copies in this file")
-    args = parser.parse_args()
-    if not args.results.exists():
-        raise SystemExit(f"no results at {args.results}; run examples/rl_comparison.py first")
-    runs = read(args.results, args.algo)
+DEFAULT_TITLE = "sbx SAC (paper settings), backbone mini, Meta-World goal hidden (one layout per seed)"
+# Modes that draw the same curve (0 throughout, say) must all stay visible: each one drawn later (MODE_ORDER)
+# is thinner or dashed, so the lines beneath it show at its edges or through its gaps.
+LINES = {"sparse": ("-", 3.6), "dense": ("-", 2.8), "marvl": ("-", 2.0), "clip": ("--", 1.5),
+         "marvl-no-cts": (":", 1.5)}  # fmt: skip
+
+
+def draw(
+    results: Path,
+    out: Path,
+    *,
+    steps: int = 100_000,
+    title: str = DEFAULT_TITLE,
+    algo: str | None = None,
+    readme: Path | None = None,
+    quiet: bool = False,
+) -> list[Path]:
+    """Draw the figure ``out`` and both tables (beside it, and in ``readme`` if given) from ``results``; the
+    files written, in that order."""
+    if not results.exists():
+        raise SystemExit(f"no results at {results}; run examples/rl_comparison.py first")
+    runs = read(results, algo)
     panels = panel_order(runs)
     cols = min(4, len(panels))
     rows_n = -(-len(panels) // cols)
@@ -199,14 +207,15 @@ def main() -> None:
     for ax, key in zip(axes.flat, panels, strict=False):
         by_mode = runs[key]
         for mode in sorted(by_mode, key=mode_rank):
-            steps, values = common_curve(finished_first(by_mode[mode], args.steps))
-            if steps.size == 0:
+            curve_steps, values = common_curve(finished_first(by_mode[mode], steps))
+            if curve_steps.size == 0:
                 continue
             mean = values.mean(axis=0)
             lo, hi = bootstrap_band(values)
             colour = COLOURS.get(mode)
-            ax.plot(steps, mean, color=colour, label=f"{mode} ({len(values)})")
-            ax.fill_between(steps, lo, hi, color=colour, alpha=0.2)
+            style, width = LINES.get(mode, ("-", 1.5))
+            ax.plot(curve_steps, mean, color=colour, linestyle=style, linewidth=width, label=f"{mode} ({len(values)})")
+            ax.fill_between(curve_steps, lo, hi, color=colour, alpha=0.2)
         ax.set_title(label(*key), fontsize=9)
         ax.set_xlabel("env steps")
         # 1 evaluation episode on a fixed layout (every episode is the same), 10 on per-episode layouts
@@ -215,19 +224,38 @@ def main() -> None:
         ax.legend(fontsize=7, title="mode (seeds)", title_fontsize=7)
     for ax in list(axes.flat)[len(panels) :]:
         ax.axis("off")
-    fig.suptitle(args.title, fontsize=10)
+    fig.suptitle(title, fontsize=10)
     fig.tight_layout()
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(args.out, dpi=110)
-    text = "\n".join(summary_table(runs, args.steps))
-    (args.out.parent / "table.md").write_text(text + "\n")
-    per_seed = "\n".join(per_seed_table(runs, args.steps))
-    (args.out.parent / "per-seed.md").write_text(per_seed + "\n")
-    print(text, per_seed, sep="\n\n")
-    print(f"wrote {args.out}, {args.out.parent / 'table.md'} and {args.out.parent / 'per-seed.md'}")
-    if args.readme is not None:
-        fill_readme(args.readme, {"rl-table": text, "rl-per-seed": per_seed})
-        print(f"replaced both tables in {args.readme}")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    text = "\n".join(summary_table(runs, steps))
+    table = out.parent / "table.md"
+    table.write_text(text + "\n")
+    per_seed = "\n".join(per_seed_table(runs, steps))
+    per_seed_path = out.parent / "per-seed.md"
+    per_seed_path.write_text(per_seed + "\n")
+    written = [out, table, per_seed_path]
+    if not quiet:
+        print(text, per_seed, sep="\n\n")
+        print(f"wrote {out}, {table} and {per_seed_path}")
+    if readme is not None:
+        fill_readme(readme, {"rl-table": text, "rl-per-seed": per_seed})
+        written.append(readme)
+        if not quiet:
+            print(f"replaced both tables in {readme}")
+    return written
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--results", type=Path, default=ROOT / "docs" / "rl" / "results.csv")
+    parser.add_argument("--out", type=Path, default=ROOT / "docs" / "rl" / "success.png")
+    parser.add_argument("--steps", type=int, default=100_000, help="the budget a finished run reaches")
+    parser.add_argument("--title", default=DEFAULT_TITLE)
+    parser.add_argument("--algo", help="plot this learner's rows (the algo column, e.g. sbx-sac) if several")
+    parser.add_argument("--readme", type=Path, help="also replace the two tables' marked copies in this file")
+    args = parser.parse_args()
+    draw(args.results, args.out, steps=args.steps, title=args.title, algo=args.algo, readme=args.readme)
 
 
 if __name__ == "__main__":

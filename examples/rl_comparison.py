@@ -21,6 +21,7 @@ import argparse
 import csv
 import datetime as dt
 import fcntl
+import importlib.util
 import json
 import os
 import subprocess
@@ -313,24 +314,24 @@ def finished_in_results(args: argparse.Namespace) -> set[tuple[str, ...]]:
 def redrawn_paths(args: argparse.Namespace, root: Path = ROOT) -> list[Path]:
     """The files that change with ``args.results``: for the default file (``root``'s docs/rl/results.csv) the
     figure, both tables and the README (its tables are drawn from this CSV, and a test holds the two equal),
-    redrawn here; any other file alone."""
+    redrawn here by plot_rl; any other file alone."""
     default = root / DEFAULT_RESULTS.relative_to(ROOT)
-    rl = default.parent
     if args.results.resolve() != default.resolve():
         return [args.results]
-    readme = root / "README.md"
-    plot = [
-        sys.executable,
-        str(ROOT / "examples" / "plot_rl.py"),
-        "--results",
-        str(args.results),
-        "--out",
-        str(rl / "success.png"),
-        "--readme",
-        str(readme),
-    ]
-    subprocess.run(plot, cwd=root, check=True, stdout=subprocess.DEVNULL)
-    return [args.results, rl / "success.png", rl / "table.md", rl / "per-seed.md", readme]
+    return [args.results, *plot_rl().draw(args.results, default.parent / "success.png", readme=root / "README.md",
+                                          quiet=True)]  # fmt: skip
+
+
+def plot_rl() -> Any:
+    """examples/plot_rl.py, this script's sibling (examples/ is not a package), loaded on first use: the
+    driver needs matplotlib only once a run has finished."""
+    if "plot_rl" not in sys.modules:
+        spec = importlib.util.spec_from_file_location("plot_rl", Path(__file__).resolve().parent / "plot_rl.py")
+        assert spec is not None and spec.loader is not None
+        module = importlib.util.module_from_spec(spec)
+        sys.modules["plot_rl"] = module
+        spec.loader.exec_module(module)
+    return sys.modules["plot_rl"]
 
 
 def git_commit(paths: list[Path], message: str) -> None:
