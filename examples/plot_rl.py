@@ -3,8 +3,9 @@
     python examples/plot_rl.py [--results docs/rl/results.csv] [--out docs/rl/success.png] [--steps 100000]
                                [--readme README.md]
 
-One panel per task (and camera variant), one colour per reward mode: mean success rate over the seeds that
-reached the budget (over every seed while none has) with a 95% bootstrap band over seeds. Prints a markdown
+One panel per task (and camera variant), one colour per reward mode (each mode drawn later is thinner or
+dashed, so equal curves all show): mean success rate over the seeds that reached the budget (over every seed
+while none has) with a 95% bootstrap band over seeds. Prints a markdown
 table (also written next to the figure as table.md): how many seeds ran (and reached the budget), final
 success (mean over those seeds at the last step they all reached), the mean over the last 5 evaluations (one
 evaluation episode on a fixed layout makes a single point 0 or 1), the first evaluation step where the
