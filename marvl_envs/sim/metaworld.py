@@ -125,7 +125,8 @@ class MetaWorldAdapter(SimAdapter):
         mujoco.mj_forward(self.env.model, self.env.data)
         self.env._prev_obs = self.env._get_curr_obs_combined_no_goal()
         obs = self.env._get_obs()
-        self._obs = self._init_obs = np.asarray(obs, dtype=np.float64)
+        self._obs = np.array(obs, dtype=np.float64)
+        self._init_obs = self._obs.copy()  # its own array: nothing that edits the current observation moves it
         self._info = {"success": 0.0, "near_object": 0.0, "grasp_success": 0.0, "unscaled_reward": 0.0}
         self._steps = 0
         return self._agent_obs(), dict(self._info)
@@ -153,7 +154,9 @@ class MetaWorldAdapter(SimAdapter):
         from metaworld.policies import ENV_POLICY_MAP  # Meta-World's scripted expert for every v3 task
 
         policy: Any = ENV_POLICY_MAP[self.task.backend_task]()  # type: ignore[abstract]
-        return lambda: np.clip(policy.get_action(self._obs), -1.0, 1.0).astype(np.float32)
+        # a copy: door-open's and door-close's experts edit the observation they are given in place
+        # (door-open: pos_door[0] -= 0.05), which shifted the signals read from it (obj_moved by +0.05)
+        return lambda: np.clip(policy.get_action(self._obs.copy()), -1.0, 1.0).astype(np.float32)
 
     def signals(self) -> dict[str, float]:
         return metaworld_signals(self.env, self._obs, self._info, self._init_obs, self._steps)
