@@ -79,16 +79,24 @@ def cache_goals_dir() -> Path:
     return catalog.cache_dir() / "goals"
 
 
-def goals_root_for(task: TaskSpec) -> Path:
-    """Where a task's goal sets live: ``goals/`` beside a user's registry file if it has one; for an installed
-    package the ones ``marvl goals`` wrote to the cache, if any; else the package's."""
-    if task.source and not catalog.is_builtin(task.source):
-        here = Path(task.source).parent
-        if (here / "goals" / task.name).is_dir():
-            return here / "goals"
-    if is_installed(goals_dir()) and (cache_goals_dir() / task.name).is_dir():  # a source checkout: its own only
-        return cache_goals_dir()
-    return goals_dir()
+def goals_root_for(task: TaskSpec, camera: str) -> Path:
+    """Where a task's goal set for ``camera`` lives: ``goals/`` beside a user's registry file if it has one; for
+    an installed package the one ``marvl goals`` wrote to the cache, if any; else the package's.
+
+    Chosen per camera: ``marvl goals <task> --camera <one>`` caches that camera's set only, and the task's other
+    cameras keep the package's sets. A set counts once its manifest is written (the manifest commits a set).
+    A user's task with the set nowhere gets its registry file's folder, where ``marvl goals`` would write it."""
+    user = bool(task.source) and not catalog.is_builtin(task.source)
+    beside = Path(task.source).parent / "goals" if user else None
+    installed = is_installed(goals_dir())  # a source checkout uses its own sets only
+    for root in (beside, cache_goals_dir() if installed else None, goals_dir()):
+        if root is not None and _has_goal_set(root, task, camera):
+            return root
+    return beside or goals_dir()
+
+
+def _has_goal_set(root: Path, task: TaskSpec, camera: str) -> bool:
+    return (root / task.name / camera / MANIFEST).is_file()
 
 
 def is_installed(path: Path) -> bool:
@@ -119,7 +127,7 @@ def load_fixed_goals(task: TaskSpec, camera: CameraSpec, root: Path | None = Non
     ``root`` defaults to :func:`goals_root_for`: a user's registry file may keep its goal sets beside
     it, written there by ``marvl goals <task> --registry <that file>``.
     """
-    folder = (root or goals_root_for(task)) / task.name / camera.name
+    folder = (root or goals_root_for(task, camera.name)) / task.name / camera.name
     what = f"task {task.name!r}, camera {camera.name!r}"
     fix = f"regenerate with {regenerate_hint(task, camera.name)}"
     user = [s.goal for s in task.stages]

@@ -163,7 +163,8 @@ def load_file(path: str | Path) -> Registry:
     path = Path(path)
     where = str(path)
     try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
+        # utf-8-sig: Windows editors (Notepad) save UTF-8 with a byte order mark, which tomllib refuses
+        data = tomllib.loads(path.read_text(encoding="utf-8-sig"))
     except FileNotFoundError:
         raise RegistryError(f"{where}: registry file not found") from None
     except UnicodeDecodeError as exc:
@@ -179,10 +180,7 @@ def load_file(path: str | Path) -> Registry:
     top_by_backbone = reward_entry.pop("by_backbone", {})
     _expect(top_by_backbone, dict, where, "reward.by_backbone", "a table keyed by backbone spec")
     reward = _parse_reward(reward_entry, where, "reward") if "reward" in data else {}
-    reward_by_backbone = {
-        spec: MappingProxyType(_parse_reward(params, where, f"reward.by_backbone.{spec}"))
-        for spec, params in top_by_backbone.items()
-    }
+    reward_by_backbone = _parse_by_backbone(top_by_backbone, where, "reward.by_backbone")
     suites = {name: _parse_suite(name, entry, where) for name, entry in data.get("suites", {}).items()}
     cameras: dict[str, dict[str, CameraSpec]] = {}
     for suite, cams in data.get("cameras", {}).items():
@@ -271,6 +269,30 @@ def _parse_reward(entry: Mapping[str, Any], where: str, name: str) -> dict[str, 
         except MarvlError as exc:
             raise RegistryError(f"{where}: {name}.{key}: {exc}") from None
     return params
+
+
+def _parse_by_backbone(table: Mapping[str, Any], where: str, name: str) -> dict[str, Mapping[str, Any]]:
+    """``[...by_backbone.<spec>]`` tables: each key a backbone spec gym.make could be given, each value reward
+    parameters."""
+    for spec in table:
+        _check_backbone_key(spec, where, f"{name}.{spec}")
+    return {spec: MappingProxyType(_parse_reward(params, where, f"{name}.{spec}")) for spec, params in table.items()}
+
+
+def _check_backbone_key(spec: str, where: str, entry: str) -> None:
+    # a misspelt spec would otherwise never match a backbone, and its settings would be silently unused
+    from marvl_envs.encoders.base import BackboneError, BackboneUnavailable  # both modules are torch-free
+    from marvl_envs.encoders.spec import parse_backbone
+
+    try:
+        parse_backbone(spec)
+    except BackboneUnavailable:  # a plugin kind whose module cannot be imported here: valid, only not usable here
+        return
+    except BackboneError as exc:
+        raise RegistryError(
+            f"{where}: {entry}: {exc}\n(a plugin kind must be registered with register_backbone_kind before the "
+            "registry file that names it)"
+        ) from None
 
 
 def _parse_suite(name: str, entry: Mapping[str, Any], where: str) -> SuiteSpec:
@@ -391,7 +413,22 @@ def _parse_stage(task: str, index: int, entry: Mapping[str, Any], path: Path) ->
         if not goal.is_file():  # now, not at the first reset of an env that needs it
             raise RegistryError(f"{where}: {entry_name}.goal: no image file at {goal} (relative paths start at the "
                                 "registry file's folder)")  # fmt: skip
+        _check_goal_image(goal, where, f"{entry_name}.goal")
     return StageSpec(text=entry["text"].strip(), until=until, goal=goal)
+
+
+def _check_goal_image(goal: Path, where: str, entry: str) -> None:
+    """Refuse a goal file that is not a readable image now, not at ``gym.make``; cheap: PIL reads the header
+    (and checks a PNG's chunks) without decoding the pixels. Any size works: encoders resize their input."""
+    from PIL import Image  # lazy: registries without goal images never load PIL
+
+    try:
+        with Image.open(goal) as img:
+            img.verify()
+    except Exception as exc:  # PIL raises OSError, SyntaxError, struct.error, DecompressionBombError, ... here
+        raise RegistryError(
+            f"{where}: {entry}: {goal} is not a readable image ({type(exc).__name__}: {exc}); give the path of a PNG"
+        ) from None
 
 
 def _parse_task(name: str, entry: Mapping[str, Any], path: Path) -> TaskSpec:
@@ -430,6 +467,7 @@ def _parse_task(name: str, entry: Mapping[str, Any], path: Path) -> TaskSpec:
     reward_entry = dict(entry.get("reward", {}))
     by_backbone = reward_entry.pop("by_backbone", {})
     _expect(by_backbone, dict, where, f"{entry_name}.reward.by_backbone", "a table keyed by backbone spec")
+    reward_by_backbone = _parse_by_backbone(by_backbone, where, f"{entry_name}.reward.by_backbone")
     return TaskSpec(
         name=name,
         suite=entry["suite"],
@@ -440,12 +478,7 @@ def _parse_task(name: str, entry: Mapping[str, Any], path: Path) -> TaskSpec:
         cameras=tuple(cameras) if cameras is not None else None,
         goal_mode=_choice(entry.get("goal_mode", "fixed"), GOAL_MODES, where, f"{entry_name}.goal_mode"),
         reward=MappingProxyType(_parse_reward(reward_entry, where, f"{entry_name}.reward")),
-        reward_by_backbone=MappingProxyType(
-            {
-                spec: MappingProxyType(_parse_reward(params, where, f"{entry_name}.reward.by_backbone.{spec}"))
-                for spec, params in by_backbone.items()
-            }
-        ),
+        reward_by_backbone=MappingProxyType(reward_by_backbone),
         max_episode_steps=_positive_int(entry, "max_episode_steps", where, entry_name),
         source=where,
         tags=tuple(tags),

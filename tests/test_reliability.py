@@ -350,9 +350,10 @@ def test_goals_are_never_written_into_an_installed_package(monkeypatch: pytest.M
     monkeypatch.setattr(goals, "goals_dir", lambda: installed)
     monkeypatch.setenv("MARVL_CACHE", str(tmp_path / "cache"))
     assert goals.default_goals_root(task) == tmp_path / "cache" / "goals"
-    assert goals.goals_root_for(task) == installed  # nothing regenerated yet: the wheel's images
-    (tmp_path / "cache" / "goals" / "drawer-open").mkdir(parents=True)
-    assert goals.goals_root_for(task) == tmp_path / "cache" / "goals"  # then the regenerated ones
+    assert goals.goals_root_for(task, "corner2") == installed  # nothing regenerated yet: the wheel's images
+    (tmp_path / "cache" / "goals" / "drawer-open" / "corner2").mkdir(parents=True)
+    (tmp_path / "cache" / "goals" / "drawer-open" / "corner2" / goals.MANIFEST).write_text("{}")
+    assert goals.goals_root_for(task, "corner2") == tmp_path / "cache" / "goals"  # then the regenerated ones
 
 
 def test_cli_goals_refuses_an_out_folder_inside_an_installed_package(tmp_path: Path, capsys) -> None:

@@ -21,8 +21,9 @@ Single-stage modes use one stage: the whole-task instruction and the final stage
 from __future__ import annotations
 
 import math
+import numbers
 from collections.abc import Mapping
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 from typing import Any
 
 import numpy as np
@@ -102,6 +103,9 @@ class RewardParams:
 
 
 PARAM_NAMES = tuple(RewardParams.__dataclass_fields__)
+# the integer parameters (counts of steps); the others are reals. Read off the annotations, so a new parameter
+# is declared once (``from __future__ import annotations`` makes them strings)
+INT_PARAMS = tuple(f.name for f in fields(RewardParams) if f.type in (int, "int"))
 
 
 def resolve_params(*layers: Mapping[str, Any]) -> RewardParams:
@@ -113,16 +117,21 @@ def resolve_params(*layers: Mapping[str, Any]) -> RewardParams:
                 continue
             if key not in PARAM_NAMES:
                 raise unknown_choice("reward parameter", key, PARAM_NAMES)
-            if isinstance(value, (bool, np.bool_)):  # True is an int, float(True) == 1.0: never a reward number
-                raise MarvlError(f"reward parameter {key}={value!r}: expected a number, not a bool")
-            merged[key] = value
-    for key in ("patience", "calibration_steps"):
-        if key in merged and isinstance(merged[key], float) and merged[key].is_integer():
-            merged[key] = int(merged[key])
-    for key in ("rho", "alpha", "quantile", "kappa", "stage_threshold"):
-        if key in merged:
-            try:
-                merged[key] = float(merged[key])
-            except (TypeError, ValueError):
-                raise MarvlError(f"reward parameter {key}={merged[key]!r}: expected a number") from None
+            merged[key] = _param_number(key, value)
     return RewardParams(**merged)
+
+
+def _param_number(key: str, value: Any) -> int | float:
+    """``value`` as the int or float parameter ``key`` takes. Only numbers pass: float("0.1") would accept a
+    string that registry files refuse, and True is an int whose float is 1.0."""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real):
+        kind = "an integer" if key in INT_PARAMS else "a number (int or float)"
+        got = "a bool" if isinstance(value, (bool, np.bool_)) else f"{type(value).__name__} {value!r}"
+        raise MarvlError(f"reward parameter {key}={value!r}: expected {kind}, got {got}")
+    if key not in INT_PARAMS:
+        return float(value)
+    if isinstance(value, numbers.Integral):
+        return int(value)  # numpy integers too
+    # 4.0 is an integer count; 4.5 stays a float, and RewardParams says it needs an integer
+    number = float(value)
+    return int(number) if number.is_integer() else number

@@ -83,7 +83,7 @@ class VlmReward:
     # --- embeddings ------------------------------------------------------------------------------------------------
     def _encode_goals(self, goals: GoalFrames) -> np.ndarray:
         images = list(goals.stages) if self.mode.multi_stage else [goals.stages[-1]]
-        return self.encoder.encode_images(np.stack(images))
+        return encode_goal_images(self.encoder, images)
 
     def _stage_embeddings(self, goal_emb: np.ndarray) -> StageEmbeddings:
         return StageEmbeddings(texts=self.text_emb, goals=goal_emb, baseline=self.baseline_emb)
@@ -147,8 +147,17 @@ class VlmReward:
         self.goals.close()
 
 
+def encode_goal_images(encoder: Encoder, images: Sequence[np.ndarray]) -> np.ndarray:
+    """Embeddings (N, D) of goal images, which may differ in size (a user's PNGs): encoders resize their input as
+    they resize frames, so images of differing shapes are encoded one by one; images of one shape (every shipped
+    set) are encoded as one batch, exactly as before."""
+    if len({image.shape for image in images}) <= 1:
+        return encoder.encode_images(np.stack(images))
+    return np.concatenate([encoder.encode_images(image[None]) for image in images])
+
+
 def _digest(items: Sequence[str]) -> str:
     return short_digest(items, 16)
 
 
-__all__ = ["FrameSetup", "VlmReward"]
+__all__ = ["FrameSetup", "VlmReward", "encode_goal_images"]
