@@ -267,8 +267,9 @@ def make_vector_env(num_envs: int = 1, num_workers: int = 0, **kwargs: Any) -> M
 
     ``num_workers=0``: all sub-envs in this process; ``W >= 1``: W render worker processes.
     """
-    if num_workers < 0:
-        raise ValueError(f"num_workers must be >= 0, got {num_workers}")
+    from marvl_envs.vector_workers import check_num_workers
+
+    num_workers = check_num_workers(num_workers)
     if num_workers == 0:
         return MarvlVectorEnv(num_envs=num_envs, **kwargs)
     return MarvlWorkerVectorEnv(num_envs=num_envs, num_workers=num_workers, **kwargs)

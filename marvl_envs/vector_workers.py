@@ -10,8 +10,10 @@ what the worker computed. The N frames are encoded in one batched forward here.
 
 Workers import the simulators but never torch. They start with ``forkserver`` (``spawn`` where that
 is missing): a forked child would inherit the parent's EGL/GL state and torch's threads, which do not
-survive a fork. As with Gymnasium's ``AsyncVectorEnv``, a script that makes such an env needs an
-``if __name__ == "__main__":`` guard, since each worker imports the script's main module.
+survive a fork. They do not re-run the main module (:func:`main_module_hidden`), so unlike Gymnasium's
+``AsyncVectorEnv`` they also start from a program read on standard input (``python - <<EOF``) or a
+script without an ``if __name__ == "__main__":`` guard, and a script that imports torch does not make
+them import it.
 
 A worker exits when the main process closes it, when its pipe reaches EOF (the main process died) or
 when the main process is gone; a worker that dies or raises makes the next call in the main process
@@ -24,9 +26,10 @@ import contextlib
 import multiprocessing as mp
 import os
 import signal
+import sys
 import time
 import traceback
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from multiprocessing import shared_memory
 from multiprocessing.connection import Connection, wait
@@ -198,6 +201,44 @@ def _attach_shared_memory(name: str) -> shared_memory.SharedMemory:
 
 
 # --- the main process side --------------------------------------------------------------------------------------
+def check_num_workers(num_workers: object) -> int:
+    """``num_workers`` as an int >= 0, or a :class:`MarvlError` naming the option and its valid values."""
+    valid = "0 (every sub-env in this process) or 1..num_envs (that many render worker processes)"
+    # bool is an int subclass: without this, num_workers=True would quietly mean one worker
+    if isinstance(num_workers, bool) or not isinstance(num_workers, int | np.integer):
+        raise MarvlError(f"num_workers must be an integer, {valid}; got {num_workers!r} ({type(num_workers).__name__})")
+    if num_workers < 0:
+        raise MarvlError(f"num_workers must be {valid}; got {num_workers}")
+    return int(num_workers)
+
+
+@contextlib.contextmanager
+def main_module_hidden() -> Iterator[None]:
+    """Hide ``__main__``'s ``__file__`` and ``__spec__`` from multiprocessing while workers start.
+
+    A spawn or forkserver child re-runs the parent's main module before it unpickles its target
+    (``multiprocessing.spawn.prepare``), from ``__spec__.name`` or else ``__file__``; it skips that when
+    neither is set, as for ``python -c``. A render worker needs nothing from the main module (its target
+    and every command it receives are marvl_envs objects), and re-running it breaks: ``python - <<EOF``
+    sets ``__file__ = "<stdin>"``, which the child cannot open ("exited with code 1"), and an unguarded
+    script would start workers again. ``Process.start()`` reads the attributes synchronously, so they are
+    missing only while the workers start, and are put back as they were; code in another thread that reads
+    ``__main__.__file__`` at that moment would not find it.
+    """
+    main = sys.modules.get("__main__")
+    if main is None:
+        yield
+        return
+    saved: dict[str, Any] = {name: vars(main)[name] for name in ("__file__", "__spec__") if name in vars(main)}
+    vars(main).pop("__file__", None)
+    if "__spec__" in saved:
+        main.__spec__ = None  # not deleted: multiprocessing reads main.__spec__ unguarded
+    try:
+        yield
+    finally:
+        vars(main).update(saved)
+
+
 def start_context() -> Any:
     """forkserver where it exists, else spawn (never fork)."""
     available = mp.get_all_start_methods()
@@ -227,6 +268,7 @@ class WorkerPool:
     """
 
     def __init__(self, num_envs: int, num_workers: int, reply_timeout_s: float = REPLY_TIMEOUT_S) -> None:
+        num_workers = check_num_workers(num_workers)
         if num_workers < 1:
             raise MarvlError(f"num_workers must be >= 1 for render workers, got {num_workers}")
         if num_workers > num_envs:
@@ -245,27 +287,32 @@ class WorkerPool:
         context = start_context()
         if context.get_start_method() == "forkserver":
             # the forkserver imports these once; every worker forked from it then starts without re-importing
-            # gymnasium/numpy/the registry ("__main__" is the default preload, kept)
+            # gymnasium/numpy/the registry ("__main__" is the default preload, kept for other users of the
+            # forkserver; started by us, under main_module_hidden, it has no main module to import)
             context.set_forkserver_preload(["__main__", "marvl_envs.env"])
         self.connections: list[Connection] = []
         self.processes: list[Any] = []
         environment = worker_environment()
         try:
-            for k in range(num_workers):
-                parent_end, child_end = context.Pipe(duplex=True)
-                process = context.Process(
-                    target=_worker_main,
-                    args=(child_end, os.getpid(), environment),
-                    name=f"marvl-render-worker-{k}",
-                    daemon=True,
-                )
-                process.start()
-                child_end.close()  # else the worker would not see EOF when this process dies
-                self.connections.append(parent_end)
-                self.processes.append(process)
+            with main_module_hidden():
+                for k in range(num_workers):
+                    self._start_worker(context, k, environment)
         except BaseException:
             self.close()
             raise
+
+    def _start_worker(self, context: Any, k: int, environment: dict[str, str]) -> None:
+        parent_end, child_end = context.Pipe(duplex=True)
+        process = context.Process(
+            target=_worker_main,
+            args=(child_end, os.getpid(), environment),
+            name=f"marvl-render-worker-{k}",
+            daemon=True,
+        )
+        process.start()
+        child_end.close()  # else the worker would not see EOF when this process dies
+        self.connections.append(parent_end)
+        self.processes.append(process)
 
     @property
     def pids(self) -> list[int | None]:
@@ -529,4 +576,13 @@ def step_simulations(envs: Sequence[WorkerSubEnv], pool: WorkerPool, actions: di
     return partials
 
 
-__all__ = ["RemoteSim", "RenderWorkerError", "WorkerPool", "WorkerSubEnv", "make_worker_envs", "step_simulations"]
+__all__ = [
+    "RemoteSim",
+    "RenderWorkerError",
+    "WorkerPool",
+    "WorkerSubEnv",
+    "check_num_workers",
+    "main_module_hidden",
+    "make_worker_envs",
+    "step_simulations",
+]

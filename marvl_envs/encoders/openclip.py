@@ -64,6 +64,12 @@ def _cache_root() -> str:
     return str(cache_dir())
 
 
+def _error_gist(exc: BaseException) -> str:
+    """The last non-empty line of an OpenVINO error (its first lines are the C++ source location)."""
+    lines = [line.strip() for line in str(exc).splitlines() if line.strip()]
+    return lines[-1] if lines else type(exc).__name__
+
+
 def _weights_digest(module: torch.nn.Module, *extra: str) -> str:
     """A content hash of ``module``'s parameters and buffers (names, shapes, dtypes, values)."""
     h = hashlib.sha256("|".join(extra).encode())
@@ -90,16 +96,40 @@ class OpenVinoImageTower:
                 "runtime='openvino' needs the package 'openvino', which is not installed: "
                 "pip install 'marvl-envs[openvino]' (or use runtime='torch')"
             ) from e
-        self.path = self._ir_path(visual, image_size, ov)
         core = ov.Core()
         config = {
             "INFERENCE_NUM_THREADS": int(threads or torch.get_num_threads()),
             "PERFORMANCE_HINT": "LATENCY",
             "INFERENCE_PRECISION_HINT": "f32",
         }
-        self._compiled = core.compile_model(core.read_model(self.path), "CPU", config)
+        self._compiled = core.compile_model(self._read_cached_ir(core, visual, image_size, ov), "CPU", config)
         self._request = self._compiled.create_infer_request()
         self._lock = threading.Lock()  # one infer request: calls from several threads take turns
+
+    def _read_cached_ir(self, core: Any, visual: torch.nn.Module, image_size: int, ov: Any) -> Any:
+        """The cached IR read back; an unreadable one (truncated, corrupt) is deleted and converted again.
+
+        OpenVINO's own error names no file, so a bad cache entry would otherwise fail every run the same way.
+        """
+        self.path = self._ir_path(visual, image_size, ov)
+        try:
+            return core.read_model(self.path)
+        except RuntimeError as exc:
+            folder = os.path.dirname(self.path)
+            warnings.warn(
+                f"the cached OpenVINO model {folder} is unreadable ({_error_gist(exc)}); deleting it and "
+                "converting the image tower again",
+                stacklevel=2,
+            )
+            shutil.rmtree(folder, ignore_errors=True)
+        self.path = self._ir_path(visual, image_size, ov)
+        try:
+            return core.read_model(self.path)
+        except RuntimeError as exc:
+            raise BackboneError(
+                f"the OpenVINO model converted into {os.path.dirname(self.path)} is unreadable even freshly "
+                f"written ({_error_gist(exc)}); delete that folder and retry, or use runtime='torch'"
+            ) from exc
 
     @staticmethod
     def _ir_path(visual: torch.nn.Module, image_size: int, ov: Any) -> str:

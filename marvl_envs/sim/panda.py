@@ -94,6 +94,12 @@ def _captured_fds() -> Iterator[list[str]]:
             printed.append(sink.read().decode(errors="replace").strip())
 
 
+def _close_quietly(env: Any) -> None:
+    """Disconnect a panda-gym env's PyBullet client, with what the EGL plugin prints on that silenced."""
+    with _captured_fds():  # the EGL plugin prints "Destroy EGL OpenGL window." on disconnect
+        env.close()
+
+
 def _build_env(make: Callable[[], Any], egl: bool) -> tuple[Any, str]:
     """``make()`` with PyBullet's connect silenced and, for ``egl``, the plugin loaded on the new client.
 
@@ -234,6 +240,11 @@ class PandaAdapter(SimAdapter):
             egl,
         )
         self.renderer = in_effect if egl else self.requested_renderer  # EGL may fall back to Tiny
+        # Closed once: by close(), when this adapter is collected, or at interpreter exit (finalizers run from
+        # atexit, before modules are torn down). Left to BulletClient.__del__, an env still referenced at exit
+        # disconnects after pybullet's module is cleared: its ``except pybullet.error`` raises a TypeError, and
+        # the EGL plugin prints its goodbye past our fd redirect.
+        self._closer = weakref.finalize(self, _close_quietly, env)
         if self.renderer == "egl":
             _egl_owner[:] = [weakref.ref(self)]
             # the plugin draws its first two frames of a new simulator without shadows (its shadow map is not
@@ -244,8 +255,7 @@ class PandaAdapter(SimAdapter):
         return env
 
     def _release(self) -> None:
-        with _captured_fds():  # the EGL plugin prints "Destroy EGL OpenGL window." on disconnect
-            self.env.close()
+        self._closer()  # idempotent: a second close() does nothing
         if _egl_holder() is self:
             _egl_owner.clear()
 
