@@ -14,7 +14,9 @@
   layout, deterministic policy and simulator), so ``--eval-episodes`` defaults to 1 there (10 otherwise).
 - Resumable: at each evaluation the model and its replay buffer go to ``<run>/checkpoint/`` (atomically
   replaced); run the same command again after an interruption and it continues from there. A finished
-  run writes ``<run>/done.json`` and is skipped. The episode in progress at the interruption is lost.
+  run writes ``<run>/done.json`` and is skipped. The episode in progress at the interruption is lost;
+  SB3's ``<run>/progress.csv`` keeps its rows up to the checkpoint and goes on after them. A run holds
+  ``<run>/.lock`` while it runs: a second run of the same folder is refused.
 - Logs to TensorBoard: SB3's rollout/success_rate and ep_rew_mean, and the reward diagnostics
   (marvl/r_vlm, marvl/score, marvl/stage, marvl/theta, marvl/r_task averaged over the logging interval).
 """
@@ -22,12 +24,16 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
+import fcntl
+import io
 import json
 import os
 import shutil
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -41,6 +47,8 @@ PAPER = {"learning_rate": 3e-4, "batch_size": 256, "tau": 0.005, "gamma": 0.99, 
 NET = [256, 256]
 EVAL_SEED = 10_000  # far from the training episodes' seeds (drawn from the run seed) and mini's held-out 100-104
 EVALS_FILE, DONE_FILE, CHECKPOINT_DIR = "evals.csv", "done.json", "checkpoint"
+PROGRESS_FILE, LOCK_FILE = "progress.csv", ".lock"  # SB3's CSV log; held by the run using the folder
+STEP_COLUMN = "time/total_timesteps"  # SB3's step count in progress.csv
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -56,7 +64,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--learning-starts", type=int, default=PAPER["learning_starts"])
     parser.add_argument("--calibration", default="auto", help="calibration file, 'auto', or 'online'")
     parser.add_argument("--goal-observation", choices=("hidden", "visible"), help="Meta-World (default: hidden)")
-    parser.add_argument("--image-size", type=int, help="square frame side (default: the encoder's input size)")
+    parser.add_argument(
+        "--image-size", type=int,
+        help="square frame side (default: twice the backbone's input size, at most the suite's 224: 128 for mini, "
+        "224 for CLIP; sparse and dense rewards render nothing)",
+    )  # fmt: skip
     parser.add_argument(
         "--render-quality", choices=RENDER_QUALITIES, help="the env's render_quality (MuJoCo; default: the suite's)"
     )
@@ -285,35 +297,109 @@ def trim_evals(path: Path, up_to: int) -> None:
         append_row(path, row)
 
 
+def kept_progress_rows(path: Path, up_to: int) -> tuple[list[str], list[dict[str, str]]]:
+    """progress.csv's header and its complete rows up to step ``up_to`` (later ones will be logged again)."""
+    if not path.exists():
+        return [], []
+    text = path.read_text()
+    if not text.endswith("\n"):  # a row cut short by the kill
+        text = text[: text.rfind("\n") + 1]
+    reader = csv.DictReader(text.splitlines())
+    rows = [r for r in reader if not r.get(STEP_COLUMN) or float(r[STEP_COLUMN]) <= up_to]
+    return list(reader.fieldnames or []), rows
+
+
+def resumed_csv_format(path: Path, up_to: int) -> Any:
+    """An SB3 CSV writer that goes on after progress.csv's rows up to ``up_to``, instead of starting it over.
+
+    SB3's CSVOutputFormat opens its file with "w+" (a resume would lose every earlier row); this one is
+    given the existing file, rewritten to the rows before the checkpoint, and its columns as its keys: new
+    columns are then added by SB3's own code (which pads the earlier rows), missing ones stay empty.
+    """
+    from stable_baselines3.common.logger import CSVOutputFormat
+
+    from marvl_envs.fileio import atomic_write
+
+    header, rows = kept_progress_rows(path, up_to)
+    buffer = io.StringIO()
+    writer = csv.DictWriter(buffer, fieldnames=header, lineterminator="\n")
+    if header:
+        writer.writeheader()
+        writer.writerows(rows)
+    atomic_write(path, buffer.getvalue().encode())  # a kill now still leaves the earlier rows on disk
+    fmt = CSVOutputFormat(os.devnull)  # its own open() would truncate progress.csv
+    fmt.file.close()
+    fmt.file = path.open("r+")  # SB3 rewrites the header in place when columns are added: not append mode
+    fmt.file.seek(0, os.SEEK_END)
+    fmt.keys = header
+    return fmt
+
+
+def configure_logger(run_dir: Path, resume_from: int | None) -> Any:
+    """SB3's stdout + CSV + TensorBoard logger; on a resume from step ``resume_from`` progress.csv is continued."""
+    from stable_baselines3.common.logger import Logger, configure, make_output_format
+
+    if resume_from is None:
+        return configure(str(run_dir), ["stdout", "csv", "tensorboard"])
+    formats = [make_output_format("stdout", str(run_dir)), resumed_csv_format(run_dir / PROGRESS_FILE, resume_from),
+               make_output_format("tensorboard", str(run_dir))]  # fmt: skip
+    return Logger(folder=str(run_dir), output_formats=formats)
+
+
+@contextlib.contextmanager
+def run_lock(run_dir: Path) -> Iterator[None]:
+    """Hold an exclusive lock on ``run_dir`` for this process; a second run on the same folder is refused."""
+    path = run_dir / LOCK_FILE
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)  # not O_TRUNC: the holder's pid stays readable
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(fd, 64, 0).decode(errors="replace").strip() or "unknown"
+            raise SystemExit(
+                f"{run_dir} is in use by another run (pid {holder}, lock {path}); two runs in one folder would "
+                "overwrite each other's checkpoints: wait for it to end, or give this one another --name or --out"
+            ) from None
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        yield
+    finally:
+        os.close(fd)  # releases the lock (the kernel does so too when the process is killed)
+
+
 def main(argv: list[str] | None = None) -> None:
     args = parse_args(argv)
     if args.threads:
         limit_threads(args.threads)  # before jax / torch / mujoco start their pools
     resolve_layout_args(args)
-    from stable_baselines3.common.logger import configure
+    run_dir = args.out / run_name(args)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    with run_lock(run_dir):  # checked under the lock: a run that just finished is skipped, not redone
+        if (run_dir / DONE_FILE).exists():
+            print(f"skip {run_dir} (done)")
+            return
+        run_training(args, run_dir)
 
+
+def run_training(args: argparse.Namespace, run_dir: Path) -> None:
+    """Train (or resume) the run in ``run_dir``; the caller holds its lock."""
     from marvl_envs.sb3 import make_sb3_vec_env
 
-    run_dir = args.out / run_name(args)
-    if (run_dir / DONE_FILE).exists():
-        print(f"skip {run_dir} (done)")
-        return
-    run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "args.json").write_text(json.dumps({k: str(v) for k, v in vars(args).items()}, indent=1))
     venv = make_sb3_vec_env(args.env, n_envs=args.n_envs, seed=args.seed, **env_options(args))
     checkpoint = run_dir / CHECKPOINT_DIR
-    wall_before = 0.0
+    wall_before, resume_from = 0.0, None
     if (checkpoint / "state.json").exists():
         state = json.loads((checkpoint / "state.json").read_text())
         model = algorithm_class(args.lib, args.algo).load(checkpoint / "model.zip", env=venv)
         model.load_replay_buffer(checkpoint / "replay_buffer.pkl")
         trim_evals(run_dir / EVALS_FILE, state["steps"])
-        wall_before = float(state.get("wall_s", 0.0))
+        wall_before, resume_from = float(state.get("wall_s", 0.0)), int(state["steps"])
         print(f"resuming {run_dir} from step {state['steps']}")
     else:
         (run_dir / EVALS_FILE).unlink(missing_ok=True)
         model = build_model(args, venv)
-    model.set_logger(configure(str(run_dir), ["stdout", "csv", "tensorboard"]))
+    model.set_logger(configure_logger(run_dir, resume_from))
     t0, start = time.perf_counter(), model.num_timesteps
     remaining = args.steps - model.num_timesteps
     if remaining > 0:

@@ -9,6 +9,7 @@ replacing the default setup's, and ``calibration="auto"`` finds only a file made
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import Any
 
@@ -17,6 +18,23 @@ from tqdm.auto import tqdm
 from marvl_envs.errors import MarvlError
 from marvl_envs.reward.calibration import default_calibration_path
 from marvl_envs.reward.calibration import find_calibration as find_calibration  # where it was before
+
+
+def check_out_file(path: Path) -> None:
+    """Refuse an output path the JSON file cannot be written to, naming what is in the way."""
+    if path.is_dir():
+        raise MarvlError(
+            f"--out {path} is a folder; give the path of the JSON file to write, e.g. --out {path / 'calibration.json'}"
+        )
+    for parent in path.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise MarvlError(
+                    f"--out {path}: {parent} is a file, not a folder; choose a path whose parent folders are folders"
+                )
+            if not os.access(parent, os.W_OK | os.X_OK):
+                raise MarvlError(f"--out {path}: the folder {parent} is not writable; choose a folder you can write to")
+            return
 
 
 def calibrate(
@@ -36,6 +54,10 @@ def calibrate(
     if steps is not None and (isinstance(steps, bool) or not isinstance(steps, int) or steps < 1):
         # 0 used to fall through to the registry's 10,000 steps: refuse it instead of guessing
         raise MarvlError(f"steps={steps!r}: calibration needs a whole number of steps >= 1 (default: the registry's)")
+    if steps is not None and "calibration_steps" in options:
+        raise MarvlError("calibration_steps is the number of calibration steps: give it once, as steps= (--steps)")
+    if out is not None:
+        check_out_file(Path(out))  # before the encoder loads and thousands of steps run
     kwargs: dict[str, Any] = {"calibration_steps": steps} if steps is not None else {}
     env = gym.make(env_id, backbone=backbone, reward=reward, **kwargs, **options)
     try:

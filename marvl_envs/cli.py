@@ -102,14 +102,34 @@ def _parse_options(pairs: Sequence[str] | None) -> dict[str, object]:
     return options
 
 
+# calibrate() parameters with a flag of their own: passed again as --option they reach calibrate() twice
+_CALIBRATE_FLAGS = {
+    "reward": "--reward", "backbone": "--backbone", "seed": "--seed", "out": "--out", "steps": "--steps",
+    "calibration_steps": "--steps",
+}  # fmt: skip
+
+
+def _calibrate_options(pairs: Sequence[str] | None) -> dict[str, object]:
+    """``--option`` pairs for calibrate(), refusing those that have their own flag."""
+    options = _parse_options(pairs)
+    for key, value in options.items():
+        if key in _CALIBRATE_FLAGS:
+            flag = _CALIBRATE_FLAGS[key]
+            raise MarvlError(f"--option {key}={value}: {key} has its own flag; use {flag} {value} instead")
+        if key == "env_id":
+            raise MarvlError(f"--option env_id={value}: give the env id as the first argument instead")
+    return options
+
+
 def cmd_calibrate(args: argparse.Namespace) -> int:
     from marvl_envs.calibrate import calibrate
 
     if args.env_id not in catalog.env_ids():
         raise unknown_choice("env id", args.env_id, catalog.env_ids(), "see `marvl list --ids`")
+    options = _calibrate_options(args.option)  # calibrate() checks --out before any step runs
     path = calibrate(
         args.env_id, steps=args.steps, backbone=args.backbone, out=args.out, seed=args.seed, reward=args.reward,
-        **_parse_options(args.option),
+        **options,
     )  # fmt: skip
     print(f"wrote {path}")
     return 0

@@ -14,6 +14,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from marvl_envs import catalog
+from marvl_envs.errors import MarvlError, unknown_choice
 
 DEMO_MODES = ("clip", "tdp", "marvl")
 
@@ -48,6 +49,15 @@ def rollout(env_id: str, seed: int, **make_kwargs: Any) -> dict[str, Any]:
     return result
 
 
+def _check_out_dir(out_dir: Path) -> None:
+    """Refuse an output folder that is, or lies under, an existing file."""
+    for path in (out_dir, *out_dir.parents):
+        if path.exists():
+            if not path.is_dir():
+                raise MarvlError(f"--out {out_dir}: {path} is a file, not a folder; choose another output folder")
+            return
+
+
 def run_demo(
     env_id: str,
     backbone: str = "mini",
@@ -58,7 +68,9 @@ def run_demo(
 ) -> dict[str, Path]:
     from marvl_envs.plotting import subplots
 
-    out_dir.mkdir(parents=True, exist_ok=True)
+    if env_id not in catalog.env_ids():  # before anything is made or written: no empty folder left behind
+        raise unknown_choice("env id", env_id, catalog.env_ids(), "see `marvl list --ids`")
+    _check_out_dir(out_dir)  # before minutes of rollouts, not when the first figure is saved
     modes = list(dict.fromkeys([*DEMO_MODES, reward]))
     runs = {
         mode: rollout(env_id, seed, reward=mode, backbone=backbone, calibration_steps=calibration_steps)
@@ -88,6 +100,7 @@ def run_demo(
     ax.set_title(f"{env_id} / backbone {backbone}: {task.instruction}")
     ax.legend(fontsize=7, loc="best")
     fig.tight_layout()
+    out_dir.mkdir(parents=True, exist_ok=True)  # only now: a rollout that fails leaves no empty folder
     reward_png = out_dir / f"{env_id}-reward.png"
     fig.savefig(reward_png, dpi=90)
 

@@ -311,12 +311,13 @@ def _per_task_weights(tasks: list[str], weights: dict[str, float]) -> np.ndarray
     reg = catalog.registry()
     backend_of = [reg.suites[reg.tasks[t].suite].backend for t in tasks]
     for name, w in weights.items():
+        flag = f"--backend-weight {name}={w}"
         if name not in BACKENDS:
-            raise MarvlError(f"backend weight for {name!r}: not a backend; known: {list(BACKENDS)}")
-        if not w > 0:
-            raise MarvlError(f"backend weight for {name!r} is {w}; weights must be > 0")
+            raise MarvlError(f"{flag}: {name!r} is not a backend; known: {list(BACKENDS)}")
+        if not (math.isfinite(w) and w > 0):  # inf would turn every draw probability into nan
+            raise MarvlError(f"{flag}: weights must be > 0 and finite (e.g. {name}=3)")
         if name not in backend_of:
-            raise MarvlError(f"backend weight for {name!r}: none of the training tasks is a {name} task")
+            raise MarvlError(f"{flag}: none of the training tasks is a {name} task")
     return np.array([weights.get(b, 1.0) for b in backend_of], np.float64)
 
 
@@ -340,6 +341,23 @@ def parse_backend_weights(items: list[str] | None) -> tuple[tuple[str, float], .
     return tuple(out)
 
 
+def _check_init_architecture(folder: Path, config: dict[str, Any]) -> None:
+    """Refuse an ``--init`` folder whose config.json describes no mini tower (e.g. a fine-tune run's)."""
+    from marvl_envs.encoders.finetuned import FORMAT as FINETUNED_FORMAT
+    from marvl_envs.encoders.mini_tower import check_arch
+
+    what = "--init continues from mini weights: a folder `marvl train-backbone` wrote, or 'mini' (the shipped ones)"
+    if config.get("format") == FINETUNED_FORMAT:
+        raise MarvlError(
+            f"--init {folder} is a `marvl finetune` run, not mini weights; {what}. "
+            f"Use the fine-tuned tower as a backbone instead: backbone='finetuned:{folder}'"
+        )
+    arch = config.get("architecture")
+    missing = check_arch(arch) if isinstance(arch, dict) else ["architecture"]
+    if missing:
+        raise MarvlError(f"--init {folder}: its config.json lacks {missing}, so it is not mini weights; {what}")
+
+
 def _init_weights(init: str | os.PathLike[str]) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
     """State dict and provenance (folder, sha256, architecture) of the weights a run continues from."""
     from safetensors.torch import load_file
@@ -348,11 +366,43 @@ def _init_weights(init: str | os.PathLike[str]) -> tuple[dict[str, torch.Tensor]
 
     folder = shipped_weights_dir() if str(init) == "mini" else Path(init).expanduser().resolve()
     config, weights = read_weights_dir(folder)  # checks the files and their sha256
+    _check_init_architecture(folder, config)
     return load_file(str(weights)), {
         "from": "mini (shipped)" if str(init) == "mini" else str(folder),
         "weights_sha256": config.get("weights_sha256"),
         "architecture": config["architecture"],
     }
+
+
+def _whole(value: object) -> bool:
+    return isinstance(value, (int, np.integer)) and not isinstance(value, bool)
+
+
+def _check_run_args(cfg: TrainConfig, seconds_budget: float | None, seed: int) -> None:
+    """Refuse settings a run would only trip over after collecting its data (up to an hour)."""
+    if not _whole(cfg.steps) or cfg.steps < 1:
+        raise MarvlError(f"--steps {cfg.steps}: the number of optimiser steps must be a whole number >= 1")
+    if not (math.isfinite(cfg.lr) and cfg.lr > 0):
+        raise MarvlError(f"--lr {cfg.lr}: the learning rate must be a finite number > 0 (default 2e-3)")
+    if seconds_budget is not None and not (math.isfinite(seconds_budget) and seconds_budget > 0):
+        raise MarvlError(
+            f"--seconds {seconds_budget}: the time budget must be a finite number of seconds > 0 "
+            "(leave --seconds out for no budget)"
+        )
+    if not _whole(seed) or seed < 0:  # numpy refuses negative seeds, but only once training starts
+        raise MarvlError(f"--seed {seed}: the seed must be a whole number >= 0")
+
+
+def _check_out_dir(out_dir: Path) -> None:
+    """Refuse an output folder that is, or lies under, an existing file (the weights are written after training)."""
+    for path in (out_dir, *out_dir.parents):
+        if path.exists():
+            if not path.is_dir():
+                raise MarvlError(
+                    f"--out {out_dir}: {path} is a file, not a folder; give a folder for the weights "
+                    "(model.safetensors and config.json are written into it)"
+                )
+            return
 
 
 def train_backbone(
@@ -383,6 +433,8 @@ def train_backbone(
 
     t_start = time.perf_counter()
     cfg = train_config or TrainConfig()
+    _check_run_args(cfg, seconds_budget, seed)
+    _check_out_dir(Path(out_dir))
     if cfg.bf16 is None:
         cfg = replace(cfg, bf16=native_bf16())
     if quick:
