@@ -313,7 +313,8 @@ class MarvlEnv(gym.Env):
         raise MarvlError(f"camera: expected a camera name or a pose dict, got {type(camera).__name__}")
 
     def _layout_key(self) -> str:
-        """What the frames' layouts are, for the calibration key: ``episode``, ``fixed`` or ``fixed:<seed>``."""
+        """What the frames' layouts are, for the calibration key: ``episode``, ``fixed:<seed>`` or ``fixed`` (a
+        fixed layout that ``reset(seed=...)`` draws: its key, and so its threshold, is chosen at each reset)."""
         if self.layout == "fixed" and self.layout_seed is not None:
             return f"fixed:{self.layout_seed}"
         return self.layout
@@ -356,8 +357,13 @@ class MarvlEnv(gym.Env):
         self._frame = None
         if self.reward_model is not None:
             self._frame = self.sim.render()
-            info.update(self.reward_model.reset(self._frame, episode_seed))
+            info.update(self.reward_model.reset(self._frame, episode_seed, layout=self._drawn_layout(episode_seed)))
         return obs, info
+
+    def _drawn_layout(self, episode_seed: int) -> str:
+        """The layout this episode shows, as calibration keys name it: ``episode`` (a new one every episode) or
+        ``fixed:<backend seed>`` (a fixed layout is its backend seed, whether from ``layout_seed`` or a reset seed)."""
+        return "episode" if self.layout == "episode" else f"fixed:{episode_seed}"
 
     def step(self, action: Any) -> tuple[Any, float, bool, bool, dict[str, Any]]:
         partial = self.step_simulation(action)
@@ -453,15 +459,25 @@ class MarvlEnv(gym.Env):
     # --- pickling (async vector envs, multiprocessing) -----------------------------------------------------------
     def __getstate__(self) -> dict[str, Any]:
         # simulators and models don't pickle; rebuild from the constructor arguments instead
-        state = {"init_kwargs": self._init_kwargs}
+        # the layout a fixed-layout env drew, and its RNG: a copy's next unseeded reset shows the same layout
+        state: dict[str, Any] = {
+            "init_kwargs": self._init_kwargs,
+            "fixed_episode_seed": self._fixed_episode_seed,
+            "np_random": None if self._np_random is None else self._np_random.bit_generator.state,
+        }
         if self.reward_model is not None:
-            state["calibration_state"] = self.reward_model.calibrator.state_dict()
+            state["thresholds"] = self.reward_model.thresholds_state()
         return state
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         self.__init__(**state["init_kwargs"])  # type: ignore[misc]
-        if "calibration_state" in state and self.reward_model is not None:
-            self.reward_model.calibrator.load_state_dict(state["calibration_state"])
+        self._fixed_episode_seed = state.get("fixed_episode_seed")
+        if state.get("np_random") is not None:
+            rng = np.random.Generator(getattr(np.random, state["np_random"]["bit_generator"])())
+            rng.bit_generator.state = state["np_random"]
+            self._np_random = rng
+        if "thresholds" in state and self.reward_model is not None:
+            self.reward_model.load_thresholds_state(state["thresholds"])
 
 
 def layout_for(env_id: str, goal_observation: str | None = None, layout: str | None = None) -> str:

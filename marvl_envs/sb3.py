@@ -111,8 +111,9 @@ def make_sb3_vec_env(
 
         raise unknown_choice("env id", env_id, catalog.env_ids())
     kwargs = {"task": task, "camera": camera, **env_kwargs}
-    if num_workers < 0:
-        raise ValueError(f"num_workers must be >= 0, got {num_workers}")
+    from marvl_envs.vector_workers import check_num_workers
+
+    num_workers = check_num_workers(num_workers)  # "2" and True are refused by name, not a TypeError
     venv: VecEnv = (
         MarvlWorkerVecEnv(n_envs, num_workers, **kwargs) if num_workers else MarvlBatchedVecEnv(n_envs, **kwargs)
     )

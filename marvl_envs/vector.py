@@ -4,7 +4,7 @@
 ``vector_entry_point``; ``vectorization_mode="sync"/"async"`` still give Gymnasium's own). Per step:
 every sub-env simulates and renders, the N frames go through the encoder in one batch, then every
 sub-env computes its reward from its embedding. The encoder is a per-process singleton, so 8
-sub-envs hold one model, and all sub-envs share one CTS calibrator (one threshold).
+sub-envs hold one model, and all sub-envs share their CTS calibrators (one threshold per layout).
 
 Autoreset follows Gymnasium 1.x's default, ``AutoresetMode.NEXT_STEP``: the step after a sub-env's
 episode ends resets that sub-env and returns its first observation, with reward 0 and
@@ -30,7 +30,7 @@ from marvl_envs.env import MarvlEnv, SimStep
 
 
 def share_calibrator(envs: list[MarvlEnv]) -> None:
-    """Give every sub-env the first one's CTS calibrator, so a vector env has one threshold."""
+    """Give every sub-env the first one's CTS thresholds, so a vector env has one threshold per layout."""
     first = envs[0].reward_model
     if first is None:
         return

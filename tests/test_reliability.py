@@ -244,11 +244,13 @@ def test_auto_calibration_file_is_keyed_by_the_whole_setup(monkeypatch: pytest.M
         env = gym.make(DRAWER, backbone=TINY, calibration="auto", **({"alpha": alpha} if alpha else {}))
         try:  # each setup finds its own file (before: the second overwrote the first, then refused as stale)
             theta = json.loads(path.read_text())["theta"]
+            env.reset(seed=0)  # the layout `marvl calibrate` measured (its default --seed): chosen at reset
             assert np.array_equal(env.unwrapped.reward_model.calibrator.theta, theta)
         finally:
             env.close()
+    env = gym.make(DRAWER, backbone=TINY, calibration="auto", alpha=0.3)
     with pytest.warns(UserWarning, match="no calibration file for this setup") as record:  # a third setup
-        env = gym.make(DRAWER, backbone=TINY, calibration="auto", alpha=0.3)
+        env.reset(seed=0)
     env.close()
     assert "params.alpha: 0.8 -> 0.3" in str(record[0].message) and "params.alpha: 0.5 -> 0.3" in str(record[0].message)
     assert env.unwrapped.reward_model.calibrator.theta is None  # online
@@ -264,6 +266,7 @@ def test_auto_calibration_still_finds_a_file_under_the_old_name(
     legacy = written.rename(written.with_name(written.name.rsplit("--", 1)[0] + ".json"))  # before the digest
     env = gym.make(DRAWER, backbone=TINY, calibration="auto")
     try:
+        env.reset(seed=0)
         assert np.array_equal(env.unwrapped.reward_model.calibrator.theta, json.loads(legacy.read_text())["theta"])
     finally:
         env.close()

@@ -352,7 +352,7 @@ def test_calibration_survives_reset():
         cal = env.unwrapped.reward_model.calibrator
         assert cal.ready and not info["calibrating"]
         theta = cal.theta.copy()
-        _, reset_info = env.reset(seed=1)
+        _, reset_info = env.reset()  # the same (fixed) layout: its threshold (another layout gets its own)
         assert reset_info["theta"] == float(theta[0])
         assert env.unwrapped.reward_model.calibrator is cal and np.array_equal(cal.theta, theta)
         *_, info = env.step(env.action_space.sample())
@@ -378,8 +378,8 @@ def test_calibration_survives_pickling():
         theta = env.unwrapped.reward_model.calibrator.theta.copy()
         clone = pickle.loads(pickle.dumps(env.unwrapped))
         assert np.array_equal(clone.reward_model.calibrator.theta, theta)
-        _, reset_info = clone.reset(seed=3)
-        assert reset_info["theta"] == float(theta[0])
+        _, reset_info = clone.reset()  # the copy keeps the layout, and so its threshold
+        assert reset_info["theta"] == float(theta[0]) and reset_info["layout"] == f"fixed:{env.unwrapped.episode_seed}"
         *_, info = clone.step(clone.action_space.sample())
         assert not info["calibrating"] and info["theta"] == float(theta[info["stage"]])
     finally:
@@ -571,8 +571,10 @@ def test_offline_default_backbone_fails_fast_with_fixes(monkeypatch, tmp_path):
 
 def test_vector_env_matches_single_envs_across_autoreset():
     n, seed, steps, horizon = 3, 7, 30, 10
-    envs = gym.make_vec(MW_ID, num_envs=n, backbone=TINY, calibration_steps=5, max_episode_steps=horizon)
-    singles = [gym.make(MW_ID, backbone=TINY, calibration_steps=5, max_episode_steps=horizon) for _ in range(n)]
+    # layout="episode": one threshold for all sub-envs (fixed layouts drawn by seed + i would each get their own)
+    kw = {"backbone": TINY, "calibration_steps": 5, "max_episode_steps": horizon, "layout": "episode"}
+    envs = gym.make_vec(MW_ID, num_envs=n, **kw)
+    singles = [gym.make(MW_ID, **kw) for _ in range(n)]
     try:
         vec = envs.unwrapped
         subs = [e.reward_model for e in vec.envs]

@@ -6,6 +6,7 @@ and the per-instance text cache, so every backbone behaves the same for reward c
 
 from __future__ import annotations
 
+import contextlib
 import threading
 from abc import ABC, abstractmethod
 from collections import OrderedDict
@@ -118,13 +119,18 @@ class Encoder(ABC):
     def _encode_text_batch(self, texts: list[str]) -> np.ndarray:
         """n <= max_batch strings -> (n, D) float features (any norm)."""
 
+    def _compute_scope(self) -> contextlib.AbstractContextManager[None]:
+        """The context every tower call runs in (torch encoders: their CPU thread budget)."""
+        return contextlib.nullcontext()
+
     # -- public API ---------------------------------------------------------------------------
     def encode_images(self, images: np.ndarray) -> np.ndarray:
         """Embed RGB uint8 frames (N, H, W, 3) or one (H, W, 3) -> float32 (N, D), unit norm."""
         arr = as_image_batch(images)
         if len(arr) == 0:
             return np.zeros((0, self.embed_dim), np.float32)
-        chunks = [self._encode_image_batch(arr[i : i + self.max_batch]) for i in range(0, len(arr), self.max_batch)]
+        with self._compute_scope():
+            chunks = [self._encode_image_batch(arr[i : i + self.max_batch]) for i in range(0, len(arr), self.max_batch)]
         return l2_normalize(np.concatenate(chunks, axis=0))
 
     def encode_image(self, image: np.ndarray) -> np.ndarray:
@@ -150,7 +156,8 @@ class Encoder(ABC):
             fresh: dict[str, np.ndarray] = {}
             for i in range(0, len(missing), self.max_batch):
                 chunk = missing[i : i + self.max_batch]
-                emb = l2_normalize(self._encode_text_batch(chunk))
+                with self._compute_scope():
+                    emb = l2_normalize(self._encode_text_batch(chunk))
                 self._tower_calls += 1
                 for t, e in zip(chunk, emb, strict=True):
                     e.flags.writeable = False  # cached rows are shared; callers get copies below

@@ -135,26 +135,41 @@ def save_calibration(
     atomic_write(path, text.encode("utf-8"))  # temp file + fsync + os.replace: never half a file
 
 
-def read_calibration(path: PathArg, env_id: str | None = None) -> dict[str, Any]:
-    """Parse and verify a file (format, version, checksum, theta); no key check. ``key`` is a CalibrationKey."""
+def read_calibration(path: PathArg, env_id: str | None = None, rebuild: str | None = None) -> dict[str, Any]:
+    """Parse and verify a file (format, version, checksum, theta); no key check. ``key`` is a CalibrationKey.
+    ``rebuild``: the ``marvl calibrate`` command that remakes it, for the messages."""
     path = Path(path)
-    fix = f"re-run `marvl calibrate {env_id or '<env-id>'}` to regenerate it"
+    command = rebuild or f"marvl calibrate {env_id or '<env-id>'}"
+    fix = f"re-run `{command}` to regenerate it"
 
     def corrupt(why: str) -> CalibrationCorrupt:
         return CalibrationCorrupt(f"calibration file {path} is corrupt ({why}); delete it and {fix}")
 
+    def not_calibration(why: str) -> CalibrationCorrupt:
+        # someone else's file: never suggest deleting it
+        return CalibrationCorrupt(
+            f"{path} is not a `marvl calibrate` file ({why}); pass the path of one (made by `{command}`), "
+            'calibration="auto" or None'
+        )
+
+    if path.is_dir():
+        raise not_calibration("it is a directory")
     try:
         raw = path.read_text(encoding="utf-8")
     except FileNotFoundError:
         raise CalibrationNotFound(f"no calibration file at {path}; {fix}") from None
-    except (OSError, UnicodeDecodeError) as e:
+    except UnicodeDecodeError as e:
+        raise not_calibration(f"not UTF-8 text: {e}") from e
+    except OSError as e:
         raise corrupt(f"unreadable: {e}") from e
     try:
         rec = json.loads(raw, parse_constant=_reject_constant)  # NaN/Infinity are not valid JSON
     except ValueError as e:
+        if not raw.lstrip().startswith("{") or FORMAT not in raw:
+            raise not_calibration(f"not JSON: {e}") from e
         raise corrupt(f"not JSON: {e}") from e
     if not isinstance(rec, dict) or rec.get("format") != FORMAT:
-        raise corrupt(f"not a {FORMAT!r} file")
+        raise not_calibration(f'no "format": {FORMAT!r} entry')
     if rec.get("version") != VERSION:
         raise corrupt(f"version {rec.get('version')!r}, this code reads version {VERSION}")
     if rec.get("checksum") != _sha256({k: v for k, v in rec.items() if k != "checksum"}):
@@ -187,11 +202,17 @@ def _what_changed(rec: dict[str, Any]) -> str:
 
 
 def load_calibration(
-    path: PathArg, expected_key: CalibrationKey, *, n_stages: int | None = None, env_id: str | None = None
+    path: PathArg,
+    expected_key: CalibrationKey,
+    *,
+    n_stages: int | None = None,
+    env_id: str | None = None,
+    rebuild: str | None = None,
 ) -> np.ndarray:
-    """Verified theta (float64, one per stage) for ``expected_key``; ``n_stages`` also checks its length."""
-    rec = read_calibration(path, env_id)
-    fix = f"re-run `marvl calibrate {env_id or '<env-id>'}`"
+    """Verified theta (float64, one per stage) for ``expected_key``; ``n_stages`` also checks its length.
+    ``rebuild``: the ``marvl calibrate`` command that measures ``expected_key``'s setup, for the messages."""
+    rec = read_calibration(path, env_id, rebuild)
+    fix = "re-run `" + (rebuild or f"marvl calibrate {env_id or '<env-id>'}") + "`"
     if rec["key"].digest() != expected_key.digest():
         changes = "; ".join(rec["key"].diff(expected_key))
         raise CalibrationStale(f"calibration file {path} was made for a different setup ({changes}); {fix}")

@@ -247,12 +247,13 @@ def _as_list(theta: np.ndarray | None) -> list[float] | None:
 def separability(encoder: Any, tasks: Sequence[str], camera: str) -> dict[str, Any]:
     """cos(final goal image of task i, instruction of task j) over the tasks that declare ``camera``."""
     from marvl_envs.goals import load_fixed_goals
+    from marvl_envs.reward.vlm import encode_goal_images
 
     reg = catalog.registry()
     names = [t for t in tasks if camera in reg.task_cameras(t)]
     if not names:
         return {"tasks": [], "matrix": [], "top1": {"image_to_text": math.nan, "text_to_image": math.nan}}
-    images = np.stack([load_fixed_goals(reg.tasks[t], reg.camera(t, camera)).stages[-1] for t in names])
+    images = [load_fixed_goals(reg.tasks[t], reg.camera(t, camera)).stages[-1] for t in names]
     texts = [reg.tasks[t].instruction for t in names]
-    matrix = M.similarity_matrix(encoder.encode_images(images), encoder.encode_texts(texts))
+    matrix = M.similarity_matrix(encode_goal_images(encoder, images), encoder.encode_texts(texts))
     return {"tasks": names, "instructions": texts, "matrix": matrix.tolist(), "top1": M.top1_accuracy(matrix)}

@@ -18,6 +18,7 @@ import numpy as np
 from marvl_envs.goals import load_fixed_goals
 from marvl_envs.reward.modes import MODES, RewardParams
 from marvl_envs.reward.pipeline import RewardPipeline, StageEmbeddings
+from marvl_envs.reward.vlm import encode_goal_images
 from marvl_envs.specs import CameraSpec, TaskSpec
 
 ENCODE_BATCH = 64  # frames per encoder call: big enough to amortise the call, small enough to bound memory
@@ -139,7 +140,7 @@ def stage_embeddings(encoder: Any, task: TaskSpec, camera: CameraSpec, multi_sta
     texts = [s.text for s in task.stages] if multi_stage else [task.instruction]
     embedded = encoder.encode_texts([*texts, task.baseline])
     images = list(goals.stages) if multi_stage else [goals.stages[-1]]
-    return StageEmbeddings(texts=embedded[:-1], goals=encoder.encode_images(np.stack(images)), baseline=embedded[-1])
+    return StageEmbeddings(texts=embedded[:-1], goals=encode_goal_images(encoder, images), baseline=embedded[-1])
 
 
 @dataclass
