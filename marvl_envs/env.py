@@ -25,6 +25,8 @@ from marvl_envs.compose import build_encoder, build_vlm_reward, make_adapter
 from marvl_envs.errors import MarvlError, unknown_choice, unknown_option
 from marvl_envs.registry import REWARD_PARAMS, camera_from_mapping
 from marvl_envs.reward.modes import RewardMode, get_mode, resolve_params
+from marvl_envs.reward.shaping import Shaping, check_task_reward, task_reward_of
+from marvl_envs.reward.state import StateReward, task_progress
 from marvl_envs.reward.vlm import FrameSetup
 from marvl_envs.sim import SimOptions, backend
 from marvl_envs.sim.base import SimAdapter
@@ -130,6 +132,8 @@ class MarvlEnv(gym.Env):
             (``{"position": [...], "lookat": [...], "fovy": 45}`` for MuJoCo, ``{"target": [...],
             "distance": 1, "yaw": 90, "pitch": -30}`` for PyBullet). Default: the suite's.
         reward: reward mode (see ``marvl_envs.reward.modes``); default from the registry (``marvl``).
+            ``marvl-state`` and ``progress`` are perfect-perception controls that score the simulator's state
+            (``marvl_envs.reward.state``): upper-bound diagnostics, not rewards for real robots.
         backbone: encoder spec (``openclip:ViT-B-32@laion2b_s34b_b79k``, ``mini``, ``tiny-random``,
             ...); default ``$MARVL_BACKBONE`` or the paper's CLIP.
         render_mode: ``"rgb_array"`` returns the frame the reward model sees.
@@ -161,6 +165,12 @@ class MarvlEnv(gym.Env):
         device, precision: encoder placement and autocast (``fp32`` | ``bf16`` | ``fp16``).
         runtime: what runs an openclip image tower: ``torch`` (default, or env ``MARVL_RUNTIME``) or
             ``openvino`` (CPU, fp32; README "Benchmarks").
+        task_reward: the sparse task reward's convention: ``"success"`` (1 on success, else 0; the paper's
+            text) or ``"success-1"`` (-1 on every step, 0 on success; the paper's code, FuRL's). Every shaped
+            mode adds ``rho *`` its shaping to it; ``dense`` is the backend's own reward.
+        shaping: ``"absolute"`` (``rho * r_vlm``, the paper's) or ``"potential"`` (``rho * (gamma * r_vlm(t) -
+            r_vlm(t-1))``, potential-based: pays nothing for standing still); see ``marvl_envs.reward.shaping``.
+        gamma: the learner's discount, for ``shaping="potential"`` (required there, refused otherwise).
         **reward_params: ``rho``, ``alpha``, ``quantile``, ``kappa``, ``stage_threshold``,
             ``patience``, ``calibration_steps``.
     """
@@ -190,6 +200,9 @@ class MarvlEnv(gym.Env):
         device: str | None = None,
         precision: str | None = None,
         runtime: str | None = None,
+        task_reward: str = "success",
+        shaping: str = "absolute",
+        gamma: float | None = None,
         id_camera: str | None = None,
         **reward_params: Any,
     ) -> None:
@@ -245,6 +258,9 @@ class MarvlEnv(gym.Env):
             device=device,
             precision=precision,
             runtime=runtime,
+            task_reward=task_reward,
+            shaping=shaping,
+            gamma=gamma,
             id_camera=id_camera,
             **reward_params,
         )
@@ -260,6 +276,8 @@ class MarvlEnv(gym.Env):
         self._fixed_episode_seed: int | None = None  # a fixed layout's backend seed once drawn
         self.pybullet_renderer = pybullet_renderer
         self.mode: RewardMode = get_mode(reward or reg.reward.get("mode", "marvl"))  # before building a simulator
+        self.task_reward = check_task_reward(task_reward)
+        self.shaping = Shaping.of(shaping, gamma, self.mode)
         encoder = None
         if self.mode.uses_vlm:  # built first: "auto" renders at the size the encoder consumes
             encoder = build_encoder(backbone, device=device, precision=precision, runtime=runtime)
@@ -288,6 +306,11 @@ class MarvlEnv(gym.Env):
             self.params = self.reward_model.params
         else:
             self.params = resolve_params(reg.reward, self.task_spec.reward, reward_params)  # no backbone here
+        self.state_reward: StateReward | None = None
+        if self.mode.from_state:
+            available = backend(suite.backend).signals[self.task_spec.backend_task]
+            self.state_reward = StateReward(self.mode, self.params, task_progress(self.task_spec, available))
+        self._potential = 0.0  # potential-based shaping: the previous state's r_vlm
         self._frame: np.ndarray | None = None
         self._steps = 0
         self._needs_reset = True
@@ -358,6 +381,12 @@ class MarvlEnv(gym.Env):
         if self.reward_model is not None:
             self._frame = self.sim.render()
             info.update(self.reward_model.reset(self._frame, episode_seed, layout=self._drawn_layout(episode_seed)))
+            self._potential = self.reward_model.start_value()
+        elif self.state_reward is not None:
+            signals = self.sim.signals()
+            self.state_reward.reset(signals)
+            self._potential = self.state_reward.value(signals)
+        info.update(task_reward=self.task_reward, shaping=self.shaping.name)
         return obs, info
 
     def _drawn_layout(self, episode_seed: int) -> str:
@@ -389,7 +418,8 @@ class MarvlEnv(gym.Env):
         """Second half of a step: reward from the frame's embedding, termination, info."""
         backend_info = partial.backend_info
         success = self.sim.is_success(backend_info)
-        r_task = 1.0 if success else 0.0
+        r_task = task_reward_of(success, self.task_reward)
+        terminated = self.terminate_on_success and success
         info: dict[str, Any] = {
             "is_success": success,
             "success": float(success),
@@ -398,14 +428,19 @@ class MarvlEnv(gym.Env):
         }
         if self.mode.name == "dense":
             reward = info["dense_reward"]
-        elif self.reward_model is not None:
-            assert embedding is not None
-            r_vlm, diagnostics = self.reward_model.step(embedding)
-            reward = r_task + self.params.rho * r_vlm
-            info.update(diagnostics, r_vlm=r_vlm)
+        elif self.mode.shaped:
+            if self.reward_model is not None:
+                assert embedding is not None
+                r_vlm, diagnostics = self.reward_model.step(embedding)
+            else:
+                assert self.state_reward is not None
+                r_vlm, diagnostics = self.state_reward.step(self.sim.signals())
+            r_shaping = self.shaping.term(self._potential, r_vlm, terminated)
+            self._potential = r_vlm
+            reward = r_task + self.params.rho * r_shaping
+            info.update(diagnostics, r_vlm=r_vlm, r_shaping=r_shaping)
         else:
             reward = r_task
-        terminated = self.terminate_on_success and success
         truncated = self._steps >= self.max_episode_steps and not terminated
         self._needs_reset = terminated or truncated
         return partial.obs, float(reward), terminated, truncated, info

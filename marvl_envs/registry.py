@@ -25,6 +25,7 @@ from typing import Any
 
 from marvl_envs.conditions import Condition, ConditionError
 from marvl_envs.errors import MarvlError, RegistryError, closest_first
+from marvl_envs.progress import ProgressTarget
 from marvl_envs.reward.modes import MODES, RewardParams
 from marvl_envs.sim import BACKENDS as BACKEND_TABLE
 from marvl_envs.sim import PYBULLET_RENDERERS
@@ -399,7 +400,8 @@ def camera_from_mapping(suite: str, name: str, entry: Mapping[str, Any], where: 
 
 def _parse_stage(task: str, index: int, entry: Mapping[str, Any], path: Path) -> StageSpec:
     where, entry_name = str(path), f"tasks.{task}.stages[{index}]"
-    _check_keys(entry, {"text": str, "until": str, "goal": str}, where, entry_name, required=("text", "until"))
+    keys = {"text": str, "until": str, "goal": str, "progress": str}
+    _check_keys(entry, keys, where, entry_name, required=("text", "until"))
     if not entry["text"].strip():
         raise RegistryError(f"{where}: {entry_name}.text: expected a non-empty string")
     try:
@@ -414,7 +416,13 @@ def _parse_stage(task: str, index: int, entry: Mapping[str, Any], path: Path) ->
             raise RegistryError(f"{where}: {entry_name}.goal: no image file at {goal} (relative paths start at the "
                                 "registry file's folder)")  # fmt: skip
         _check_goal_image(goal, where, f"{entry_name}.goal")
-    return StageSpec(text=entry["text"].strip(), until=until, goal=goal)
+    progress = None
+    if "progress" in entry:  # how a 0/1 end condition's progress is measured: "<signal> -> <target>"
+        try:
+            progress = ProgressTarget.parse(entry["progress"])
+        except ConditionError as exc:
+            raise RegistryError(f"{where}: {entry_name}.progress: {exc}") from None
+    return StageSpec(text=entry["text"].strip(), until=until, goal=goal, progress=progress)
 
 
 def _check_goal_image(goal: Path, where: str, entry: str) -> None:
@@ -493,6 +501,11 @@ def _check_task_signals(task: TaskSpec, backend: str) -> None:
     for i, stage in enumerate(task.stages):
         try:
             stage.until.check_signals(available, f"tasks.{task.name}.stages[{i}].until")
+            if stage.progress is not None and stage.progress.signal not in available:
+                raise ConditionError(
+                    f"tasks.{task.name}.stages[{i}].progress: unknown signal {stage.progress.signal!r}; "
+                    f"available signals: {sorted(available)}"
+                )
         except ConditionError as exc:
             raise RegistryError(f"{task.source}: {exc}") from None
 

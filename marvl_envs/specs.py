@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from marvl_envs.conditions import Condition
+from marvl_envs.progress import ProgressTarget
 
 CAMERA_KINDS = ("named", "pose", "orbit")
 GOAL_MODES = ("fixed", "episode")
@@ -57,6 +58,7 @@ class StageSpec:
     text: str
     until: Condition
     goal: Path | None = None
+    progress: ProgressTarget | None = None  # how a 0/1 end condition's progress is measured (marvl_envs.progress)
 
 
 @dataclass(frozen=True)

@@ -97,8 +97,8 @@ def test_replayed_pipeline_matches_the_env_reward(mode: str) -> None:
     ours.calibrate([cal.sequence(cam.name)])
     theta = ours.theta(mode)
     assert theta is not None
+    env.reset(seed=100)  # a new fixed layout: it gets its threshold at this reset, so ours is set after it
     base.reward_model.pipeline.calibrator = OnlineCalibrator.from_theta(theta)
-    env.reset(seed=100)
     oracle = base.sim.make_oracle()
     env_rewards = [env.step(oracle())[4]["r_vlm"] for _ in range(25)]
     ep = run_episode(base, encoder, 100, "oracle", lambda t: [cam], 25)

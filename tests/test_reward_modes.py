@@ -129,6 +129,8 @@ def test_every_mode_makes_resets_and_steps(mode, env_id):
                 assert reward == info["r_task"] + env.unwrapped.params.rho * info["r_vlm"]
             elif mode == "dense":
                 assert reward == info["dense_reward"]
+            elif spec.from_state:  # the perfect-perception controls: scored from the state, no frame
+                assert reward == info["r_task"] + env.unwrapped.params.rho * info["r_vlm"] and "progress" in info
             else:
                 assert reward == info["r_task"] and "r_vlm" not in info
     finally:

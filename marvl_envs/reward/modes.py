@@ -13,9 +13,13 @@ marvl              multi         tdp          yes    the full method
 marvl-no-tdp       multi         cosine       yes    ablation: no task direction projection
 marvl-no-stages    single        tdp          yes    ablation: no multi-stage (same as tdp+cts)
 marvl-no-cts       multi         tdp          no     ablation: no gating
+marvl-state        multi         progress     yes    control: MARVL with a perfect encoder (state)
+progress           multi         progress     no     control: r_task + rho * state progress
 =================  ============  ===========  =====  ============================================
 
-Single-stage modes use one stage: the whole-task instruction and the final stage's goal image.
+Single-stage modes use one stage: the whole-task instruction and the final stage's goal image. The two
+controls read each stage's progress off the simulator's state (``marvl_envs.progress``) and render nothing:
+upper-bound diagnostics, not rewards for real robots.
 """
 
 from __future__ import annotations
@@ -36,8 +40,18 @@ class RewardMode:
     name: str
     uses_vlm: bool
     multi_stage: bool = False
-    score: str = "cosine"  # cosine | tdp | vlmrm
+    score: str = "cosine"  # cosine | tdp | vlmrm | progress (from the simulator's state)
     gated: bool = False
+
+    @property
+    def from_state(self) -> bool:
+        """A perfect-perception control: its score is the simulator's per-stage progress, not a frame's."""
+        return self.score == "progress"
+
+    @property
+    def shaped(self) -> bool:
+        """Adds rho * a shaping reward to the task reward (every mode but sparse and dense)."""
+        return self.uses_vlm or self.from_state
 
 
 MODES: dict[str, RewardMode] = {
@@ -53,6 +67,8 @@ MODES: dict[str, RewardMode] = {
         RewardMode("marvl-no-tdp", uses_vlm=True, multi_stage=True, score="cosine", gated=True),
         RewardMode("marvl-no-stages", uses_vlm=True, score="tdp", gated=True),
         RewardMode("marvl-no-cts", uses_vlm=True, multi_stage=True, score="tdp"),
+        RewardMode("marvl-state", uses_vlm=False, multi_stage=True, score="progress", gated=True),
+        RewardMode("progress", uses_vlm=False, multi_stage=True, score="progress"),
     )
 }
 

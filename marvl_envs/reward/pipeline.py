@@ -95,6 +95,19 @@ class RewardPipeline:
             return float(vlmrm_score(frame, text, self.emb.baseline, p.alpha))
         return float(cosine(frame, text))
 
+    def value(self, frame: np.ndarray) -> float:
+        """The r_vlm ``frame`` would earn in the current stage, with no side effect (no calibration sample, no
+        stage update): the potential of potential-based shaping."""
+        frame = np.asarray(frame, dtype=np.float64)
+        stage, n = self.tracker.stage, self.emb.n_stages
+        score = self._score(frame, stage)
+        if self.mode.gated:
+            theta = self.theta
+            if theta is None:
+                return 0.0  # the calibration window pays nothing
+            score = float(cts_gate(score, float(theta[stage]), self.params.kappa))
+        return staged_reward(stage, n, score) if self.mode.multi_stage else score
+
     def step(self, frame: np.ndarray) -> tuple[float, dict[str, Any]]:
         """Reward for one frame embedding; returns (r_vlm, diagnostics)."""
         frame = np.asarray(frame, dtype=np.float64)

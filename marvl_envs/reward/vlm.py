@@ -237,6 +237,12 @@ class VlmReward:
             "theta_source": self.threshold_source,
         }
 
+    def start_value(self) -> float:
+        """The r_vlm of this episode's first frame (after :meth:`reset`), the first potential of potential-based
+        shaping."""
+        start = self.pipeline.start_of(0)
+        return self.pipeline.value(start)
+
     def step(self, embedding: np.ndarray) -> tuple[float, dict[str, Any]]:
         r_vlm, diagnostics = self.pipeline.step(embedding)
         diagnostics["theta_source"] = self.threshold_source  # "online" or "file:<path>": where theta came from

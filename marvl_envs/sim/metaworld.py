@@ -127,9 +127,22 @@ class MetaWorldAdapter(SimAdapter):
         obs = self.env._get_obs()
         self._obs = np.array(obs, dtype=np.float64)
         self._init_obs = self._obs.copy()  # its own array: nothing that edits the current observation moves it
-        self._info = {"success": 0.0, "near_object": 0.0, "grasp_success": 0.0, "unscaled_reward": 0.0}
+        self._info = self._reset_info()
         self._steps = 0
         return self._agent_obs(), dict(self._info)
+
+    def _reset_info(self) -> dict[str, Any]:
+        """The info signals of the reset state: the flags 0 (nothing is done yet) and the distances (obj_to_target)
+        as Meta-World's own evaluation computes them, so per-stage progress starts from the real distance, not 0.
+        ``evaluate_state`` only reads the state here, but any attribute it might set is put back."""
+        saved = episode_attributes(self.env)
+        try:
+            _, info = self.env.evaluate_state(self._obs, np.zeros(self.action_space.shape, np.float64))
+        finally:
+            for name, value in saved.items():
+                setattr(self.env, name, value)
+        return {"success": 0.0, "near_object": 0.0, "grasp_success": 0.0, "unscaled_reward": 0.0,
+                "obj_to_target": float(info.get("obj_to_target", 0.0))}  # fmt: skip
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, dict[str, Any]]:
         obs, reward, _, _, info = self.env.step(np.asarray(action, dtype=np.float64))
