@@ -63,7 +63,7 @@ def test_progress_control_renders_nothing_and_rises_to_one_at_success():
         assert base.reward_model is None and base._frame is None  # no encoder, no frame
         first = next(t for t, i in enumerate(rollout) if i["is_success"])
         r = np.array([i["r_vlm"] for i in rollout])
-        assert r[first] == 1.0 and 0.0 <= r.min() and r[: first - 20].max() < 0.75
+        assert r[first] == 1.0 and r.min() >= 0.0 and r[: first - 20].max() < 0.75
         assert [i["reward"] for i in rollout[:3]] == pytest.approx([-1 + base.params.rho * x for x in r[:3]])
         stages = [i["stage"] for i in rollout]
         assert stages == sorted(stages) and stages[0] == 0 and stages[-1] == 1  # never decreases
