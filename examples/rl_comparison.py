@@ -43,7 +43,11 @@ PAPER_TASKS = ("reach", "button-press-topdown", "window-close", "panda-reach")
 DEFAULT_MODES = ("sparse", "marvl", "dense")
 # outside the work tree, which a new session lays anew; checkpoints and logs live here, results in git
 DEFAULT_RUNS = Path(os.environ.get("MARVL_CACHE", Path.home() / ".cache" / "marvl_envs")).expanduser() / "rl-runs"
-COLUMNS = ("task", "camera", "mode", "algo", "seed", "step", "success_rate", "goal_obs", "layout")
+COLUMNS = ("task", "camera", "mode", "algo", "seed", "step", "success_rate", "goal_obs", "layout", "task_reward",
+           "backbone")  # fmt: skip
+# what rows written before a column existed mean: the 0/1 task reward, and `mini` for the modes that encode frames
+COLUMN_DEFAULTS = {"task_reward": "success", "backbone": "mini"}
+NO_BACKBONE = "-"  # the backbone column of a mode that encodes no frame (sparse, dense, the state controls)
 # Until a run of a kind has finished in --out, --finish-by goes by these: steps/s of the slowest finished
 # sbx-SAC run of each kind on the 2-core CI machine with two lanes (sessions 10-11), and the wall time of
 # `marvl calibrate` per 10k random steps there. A kind missing here (fetch, kitchen) has no guess and starts.
@@ -89,6 +93,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--lib", default="sbx")
     p.add_argument("--algo", default="sac")
     p.add_argument("--backbone", default="mini")
+    p.add_argument(
+        "--task-reward", choices=("success", "success-1"), default="success",
+        help="the sparse task reward's convention (train.py --task-reward): 1/0 or the paper's code's -1/0",
+    )  # fmt: skip
+    p.add_argument("--shaping", choices=("absolute", "potential"), default="absolute", help="train.py --shaping")
     p.add_argument("--goal-observation", default="hidden", choices=("hidden", "visible"))
     p.add_argument(
         "--render-quality", default="decimated", choices=RENDER_QUALITIES,
@@ -198,6 +207,8 @@ def run_dir(args: argparse.Namespace, run: Run) -> Path:
     tag = "-fixed" if run.layout(args.goal_observation) == "fixed" else ""
     quality = render_quality(args, run)
     tag += f"-{quality}" if quality else ""
+    tag += "" if args.task_reward == "success" else f"-{args.task_reward}"  # earlier folders keep their names
+    tag += "" if args.shaping == "absolute" else f"-{args.shaping}"
     return args.out / f"{run.env_id}-{args.lib}-{args.algo}-{run.mode}-{args.backbone}-s{run.seed}{tag}"
 
 
@@ -209,6 +220,7 @@ def train_command(args: argparse.Namespace, run: Run) -> list[str]:
            "--eval-every", str(args.eval_every)]  # fmt: skip
     if args.eval_episodes is not None:
         cmd += ["--eval-episodes", str(args.eval_episodes)]
+    cmd += ["--task-reward", args.task_reward, "--shaping", args.shaping]
     if is_metaworld(run.task):
         cmd += ["--goal-observation", args.goal_observation]
     quality = render_quality(args, run)
@@ -221,7 +233,7 @@ def calibration_command(args: argparse.Namespace, run: Run) -> tuple[Path, list[
     """``marvl calibrate`` for a gated mode (None for the others): once per (id, mode), and per seed on a
     fixed layout (train.py sets ``layout_seed`` to the run seed), with the run's render quality, so its file
     is the one ``calibration="auto"`` finds; with the marker file that says it ran."""
-    if not get_mode(run.mode).gated:  # no CTS threshold to calibrate
+    if not get_mode(run.mode).gated:  # no CTS threshold to calibrate (marvl-state has one: from the state)
         return None
     fixed = run.layout(args.goal_observation) == "fixed"
     quality = render_quality(args, run)
@@ -274,7 +286,8 @@ def _merge_results_locked(args: argparse.Namespace, runs: list[Run]) -> int:
         cell = {"task": run.task, "camera": run.camera or "default", "mode": run.mode,
                 "algo": f"{args.lib}-{args.algo}", "seed": run.seed,
                 "goal_obs": args.goal_observation if is_metaworld(run.task) else "visible",
-                "layout": run.layout(args.goal_observation)}  # fmt: skip
+                "layout": run.layout(args.goal_observation), "task_reward": args.task_reward,
+                "backbone": backbone_column(args, run)}  # fmt: skip
         with path.open() as f:
             evals = list(csv.DictReader(f))
         rows += [{**cell, "step": int(e["step"]), "success_rate": float(e["success_rate"])} for e in evals]
@@ -282,7 +295,7 @@ def _merge_results_locked(args: argparse.Namespace, runs: list[Run]) -> int:
     if args.results.exists():  # keep rows of runs outside this invocation's grid (other learners' included)
         ours = {row_key(r) for r in rows}
         with args.results.open() as f:
-            old = [r for r in csv.DictReader(f) if row_key(r) not in ours]
+            old = [r for r in map(with_defaults, csv.DictReader(f)) if row_key(r) not in ours]
     merged = sorted([*old, *rows], key=lambda r: (r["task"], r["camera"], r["mode"], int(r["seed"]), int(r["step"])))
     tmp = args.results.with_suffix(".csv.tmp")
     with tmp.open("w", newline="") as f:
@@ -293,14 +306,31 @@ def _merge_results_locked(args: argparse.Namespace, runs: list[Run]) -> int:
     return len(merged)
 
 
+KEY_COLUMNS = ("task", "camera", "mode", "algo", "seed", "layout", "task_reward", "backbone")
+
+
 def row_key(row: dict[str, Any]) -> tuple[str, ...]:
-    """The run a results row belongs to: task, camera, mode, learner, seed and layout."""
-    return tuple(str(row[k]) for k in ("task", "camera", "mode", "algo", "seed", "layout"))
+    """The run a results row belongs to: task, camera, mode, learner, seed, layout, task reward and backbone."""
+    row = with_defaults(row)
+    return tuple(str(row[k]) for k in KEY_COLUMNS)
+
+
+def with_defaults(row: dict[str, Any]) -> dict[str, Any]:
+    """A results row with the columns added since it was written filled in as they were then."""
+    out = {**row}
+    for column, default in COLUMN_DEFAULTS.items():
+        if not out.get(column):
+            out[column] = default if column != "backbone" or get_mode(out["mode"]).uses_vlm else NO_BACKBONE
+    return out
+
+
+def backbone_column(args: argparse.Namespace, run: Run) -> str:
+    return args.backbone if get_mode(run.mode).uses_vlm else NO_BACKBONE
 
 
 def result_key(args: argparse.Namespace, run: Run) -> tuple[str, ...]:
     return (run.task, run.camera or "default", run.mode, f"{args.lib}-{args.algo}", str(run.seed),
-            run.layout(args.goal_observation))  # fmt: skip
+            run.layout(args.goal_observation), args.task_reward, backbone_column(args, run))  # fmt: skip
 
 
 def finished_in_results(args: argparse.Namespace) -> set[tuple[str, ...]]:

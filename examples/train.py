@@ -63,6 +63,14 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--learning-starts", type=int, default=PAPER["learning_starts"])
     parser.add_argument("--calibration", default="auto", help="calibration file, 'auto', or 'online'")
+    parser.add_argument(
+        "--task-reward", choices=("success", "success-1"), default="success",
+        help="the sparse task reward's convention: 1/0 (the paper's text) or -1/0 (the paper's code, FuRL's)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--shaping", choices=("absolute", "potential"), default="absolute",
+        help="rho * r_vlm (the paper's) or potential-based rho * (gamma * r_vlm' - r_vlm) with the learner's gamma",
+    )  # fmt: skip
     parser.add_argument("--goal-observation", choices=("hidden", "visible"), help="Meta-World (default: hidden)")
     parser.add_argument(
         "--image-size", type=int,
@@ -139,11 +147,17 @@ def algorithm_class(lib: str, algo: str) -> Any:
 
 def env_options(args: argparse.Namespace) -> dict[str, Any]:
     options: dict[str, Any] = {"reward": args.reward, "terminate_on_success": False, **layout_options(args)}
+    if args.task_reward != "success":  # unset stays the env's default, so runs made before the option are unchanged
+        options["task_reward"] = args.task_reward
+    if args.shaping == "potential":
+        options.update(shaping="potential", gamma=PAPER["gamma"])  # the learner's discount
     if args.goal_observation:
         options["goal_observation"] = args.goal_observation
     if args.image_size:
         options["image_size"] = (args.image_size, args.image_size)
-    if args.reward not in ("sparse", "dense"):
+    from marvl_envs.reward.modes import get_mode
+
+    if get_mode(args.reward).uses_vlm:  # the modes that render and encode (not the state controls)
         options.update(backbone=args.backbone, calibration=None if args.calibration == "online" else args.calibration)
         if args.render_quality:  # frames only exist in the modes that score them
             options["render_quality"] = args.render_quality

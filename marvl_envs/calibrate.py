@@ -62,7 +62,7 @@ def calibrate(
     env = gym.make(env_id, backbone=backbone, reward=reward, **kwargs, **options)
     try:
         base: Any = env.unwrapped
-        model = getattr(base, "reward_model", None)
+        model = getattr(base, "reward_model", None) or getattr(base, "state_reward", None)  # VLM or state modes
         if model is None or not model.mode.gated:
             raise MarvlError(f"reward mode {reward!r} has no CTS gate to calibrate; use marvl, tdp+cts, ...")
         n = model.params.calibration_steps

@@ -309,7 +309,8 @@ class MarvlEnv(gym.Env):
         self.state_reward: StateReward | None = None
         if self.mode.from_state:
             available = backend(suite.backend).signals[self.task_spec.backend_task]
-            self.state_reward = StateReward(self.mode, self.params, task_progress(self.task_spec, available))
+            progress = task_progress(self.task_spec, available)
+            self.state_reward = StateReward(self.mode, self.params, progress, task, calibration)
         self._potential = 0.0  # potential-based shaping: the previous state's r_vlm
         self._frame: np.ndarray | None = None
         self._steps = 0
@@ -384,7 +385,7 @@ class MarvlEnv(gym.Env):
             self._potential = self.reward_model.start_value()
         elif self.state_reward is not None:
             signals = self.sim.signals()
-            self.state_reward.reset(signals)
+            info.update(self.state_reward.reset(signals, self._drawn_layout(episode_seed)))
             self._potential = self.state_reward.value(signals)
         info.update(task_reward=self.task_reward, shaping=self.shaping.name)
         return obs, info

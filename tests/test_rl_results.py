@@ -53,9 +53,10 @@ def test_merging_one_learners_run_keeps_anothers_rows_of_the_same_cell(tmp_path)
     assert kept == {("sbx-sac", "0", "0.0"), ("sbx-sac", "5000", "0.3"), ("sb3-sac", "0", "0.1"),
                     ("sb3-sac", "5000", "0.4")}  # fmt: skip
     # both learners' rows reach the budget; the grid skips only its own learner's
-    assert rl.finished_in_results(args) == {("reach", "default", "dense", learner, "0", "fixed") for learner in
-                                            ("sbx-sac", "sb3-sac")}  # fmt: skip
-    assert rl.result_key(args, run) == ("reach", "default", "dense", "sb3-sac", "0", "fixed")
+    # rows written before the task_reward and backbone columns read as the 0/1 reward, no backbone (dense)
+    assert rl.finished_in_results(args) == {("reach", "default", "dense", learner, "0", "fixed", "success", "-")
+                                            for learner in ("sbx-sac", "sb3-sac")}  # fmt: skip
+    assert rl.result_key(args, run) == ("reach", "default", "dense", "sb3-sac", "0", "fixed", "success", "-")
     assert folder.name.endswith("-s0-fixed")  # named apart from earlier per-episode-layout runs
 
 
@@ -336,3 +337,26 @@ def test_git_commit_redraws_the_figure_tables_and_readme_for_the_default_results
     assert paths[0] == results and tmp_path / "README.md" in paths
     assert all(p.exists() for p in paths)
     assert (tmp_path / "README.md").read_text() == readme  # the table back as the committed CSV gives it
+
+
+def test_runs_in_another_task_reward_convention_are_other_cells(tmp_path):
+    """The paper's code convention (-1/0) is another experiment: its rows never count as the 0/1 rows' runs,
+    and its run folders are named apart."""
+    rl = load_example("rl_comparison")
+    results = tmp_path / "results.csv"
+    write_rows(results, [row("sbx-sac", 0, 0.0) | {"mode": "sparse"}, row("sbx-sac", 5000, 0.3) | {"mode": "sparse"}])
+    argv = ["--tasks", "reach", "--modes", "sparse", "--seeds", "0", "--steps", "5000", "--out", str(tmp_path / "r"),
+            "--results", str(results)]  # fmt: skip
+    shifted = rl.parse_args([*argv, "--task-reward", "success-1"])
+    run = rl.Run("reach", None, "sparse", 0)
+    assert rl.result_key(rl.parse_args(argv), run) in rl.finished_in_results(shifted)  # the 0/1 run is done
+    assert rl.result_key(shifted, run) not in rl.finished_in_results(shifted)
+    assert rl.run_dir(shifted, run).name.endswith("-fixed-success-1")
+    assert "--task-reward" in rl.train_command(shifted, run) and "success-1" in rl.train_command(shifted, run)
+    folder = rl.run_dir(shifted, run)
+    folder.mkdir(parents=True)
+    (folder / "evals.csv").write_text("step,success_rate\n0,0.0\n5000,1.0\n")
+    assert rl.merge_results(shifted, [run]) == 4  # beside the 0/1 rows, not instead of them
+    with results.open() as f:
+        rows = list(csv.DictReader(f))
+    assert {(r["task_reward"], r["backbone"]) for r in rows} == {("success", "-"), ("success-1", "-")}

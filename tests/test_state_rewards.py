@@ -174,3 +174,24 @@ def test_a_declared_progress_signal_is_used_and_checked(tmp_path):
         marvl_envs.register_file(user_registry(tmp_path / "..", "drawer_gap -> 0.1"))
     with pytest.raises(RegistryError, match="progress target like"):
         marvl_envs.register_file(user_registry(tmp_path / "../..", "obj_moved > 0.1"))
+
+
+def test_marvl_state_thresholds_come_from_marvl_calibrate_for_their_layout(monkeypatch, tmp_path):
+    from marvl_envs.calibrate import calibrate
+    from marvl_envs.reward.calibration import read_calibration
+
+    monkeypatch.setenv("MARVL_CACHE", str(tmp_path))
+    path = calibrate(DRAWER, steps=30, reward="marvl-state", layout_seed=3)
+    theta = read_calibration(path)["theta"]
+    env = gym.make(DRAWER, reward="marvl-state", calibration="auto", layout_seed=3)
+    try:
+        _, info = env.reset(seed=0)
+        assert info["theta_source"] == f"file:{path}" and info["theta"] == theta[0]
+        assert not env.step(env.action_space.sample())[4]["calibrating"]
+    finally:
+        env.close()
+    other = gym.make(DRAWER, reward="marvl-state", calibration="auto", layout_seed=4)  # another layout: online
+    try:
+        assert other.reset(seed=0)[1]["theta_source"] == "online"
+    finally:
+        other.close()

@@ -10,16 +10,21 @@ not rewards to train real robots with (they read object and goal positions a cam
 
 from __future__ import annotations
 
+import os
 from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
 
+from marvl_envs.digest import short_digest
 from marvl_envs.progress import StageProgress, TaskProgress
+from marvl_envs.reward.calibration import CalibrationKey, find_calibration, load_calibration
 from marvl_envs.reward.gating import OnlineCalibrator, cts_gate
 from marvl_envs.reward.modes import RewardMode, RewardParams
 from marvl_envs.reward.stages import staged_reward
 from marvl_envs.specs import TaskSpec
+
+STATE_CAMERA = STATE_BACKBONE = "state"  # what a state mode's calibration key has where a VLM mode's names them
 
 
 def task_progress(task: TaskSpec, available: set[str] | frozenset[str]) -> TaskProgress:
@@ -35,18 +40,59 @@ class StateReward:
         >>> from marvl_envs.reward.modes import MODES, RewardParams
         >>> tp = TaskProgress([StageProgress.of(Condition.parse("d < 0.1"), {"d"})])
         >>> r = StateReward(MODES["progress"], RewardParams(), tp)
-        >>> r.reset({"d": 0.5})
+        >>> _ = r.reset({"d": 0.5})
         >>> round(r.step({"d": 0.3})[0], 3)
         0.5
     """
 
-    def __init__(self, mode: RewardMode, params: RewardParams, progress: TaskProgress) -> None:
-        self.mode, self.params, self.progress = mode, params, progress
-        # measured on the env's own layouts, as the VLM pipeline's online calibration is (it survives resets)
-        self.calibrator = OnlineCalibrator(params.calibration_steps, params.quantile, progress.n_stages)
+    def __init__(
+        self,
+        mode: RewardMode,
+        params: RewardParams,
+        progress: TaskProgress,
+        task: str = "",
+        calibration: str | os.PathLike[str] | None = None,
+    ) -> None:
+        """``calibration``: a ``marvl calibrate`` file, ``"auto"`` or None (online), as for the VLM modes."""
+        self.mode, self.params, self.progress, self.task = mode, params, progress, task
+        self._calibration = calibration
+        # one threshold per layout, as the VLM pipeline has (theta is only used on the layout it was measured on)
+        self._thresholds: dict[str, tuple[OnlineCalibrator, str]] = {}
+        self.layout = ""
+        self.calibrator = self._new_calibrator()
+        self.threshold_source = "online"
 
-    def reset(self, signals: Mapping[str, float]) -> None:
+    def _new_calibrator(self) -> OnlineCalibrator:
+        return OnlineCalibrator(self.params.calibration_steps, self.params.quantile, self.progress.n_stages)
+
+    def calibration_key(self, layout: str | None = None) -> CalibrationKey:
+        """What theta depends on: the task, its stage conditions and progress targets, the quantile, the layout."""
+        stages = [f"{s.condition.text} | {s.targets}" for s in self.progress.stages]
+        params: dict[str, Any] = {"quantile": self.params.quantile, "stages": short_digest(stages, 16)}
+        params["layout"] = layout or self.layout
+        return CalibrationKey(self.task, STATE_CAMERA, STATE_BACKBONE, self.mode.name, params)
+
+    def reset(self, signals: Mapping[str, float], layout: str = "episode") -> dict[str, Any]:
+        """Start an episode on ``layout`` (``episode`` or ``fixed:<backend seed>``): its own threshold from now on."""
+        if self.mode.gated and layout != self.layout:
+            if layout not in self._thresholds:
+                self._thresholds[layout] = self._threshold_for(layout)
+            self.calibrator, self.threshold_source = self._thresholds[layout]
+        self.layout = layout
         self.progress.reset(signals)
+        theta = self.calibrator.theta if self.mode.gated and self.calibrator.ready else None
+        return {"stage": 0, "n_stages": self.progress.n_stages, "layout": layout,
+                "theta": None if theta is None else float(theta[0]), "theta_source": self.threshold_source}  # fmt: skip
+
+    def _threshold_for(self, layout: str) -> tuple[OnlineCalibrator, str]:
+        key, path = self.calibration_key(layout), self._calibration
+        if path == "auto":
+            path = find_calibration(key)
+        if path is None:
+            return self._new_calibrator(), "online"
+        theta = load_calibration(path, key, n_stages=self.progress.n_stages)
+        calibrator = OnlineCalibrator.from_theta(theta, self.params.calibration_steps, self.params.quantile)
+        return calibrator, f"file:{path}"
 
     def value(self, signals: Mapping[str, float]) -> float:
         """The reward these signals would earn now, with no side effect (the potential of potential-based shaping)."""
@@ -86,6 +132,7 @@ class StateReward:
             "progress": overall,
             "theta": None if theta is None else float(np.asarray(theta)[stage]),
             "calibrating": calibrating,
+            "theta_source": self.threshold_source,
         }
 
 
