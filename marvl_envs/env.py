@@ -25,6 +25,7 @@ from marvl_envs.compose import build_encoder, build_vlm_reward, make_adapter
 from marvl_envs.errors import MarvlError, unknown_choice, unknown_option
 from marvl_envs.registry import REWARD_PARAMS, camera_from_mapping
 from marvl_envs.reward.modes import RewardMode, get_mode, resolve_params
+from marvl_envs.reward.pipeline import StageEmbeddings
 from marvl_envs.reward.shaping import Shaping, check_task_reward, task_reward_of
 from marvl_envs.reward.state import StateReward, task_progress
 from marvl_envs.reward.vlm import FrameSetup
@@ -171,6 +172,9 @@ class MarvlEnv(gym.Env):
         shaping: ``"absolute"`` (``rho * r_vlm``, the paper's) or ``"potential"`` (``rho * (gamma * r_vlm(t) -
             r_vlm(t-1))``, potential-based: pays nothing for standing still); see ``marvl_envs.reward.shaping``.
         gamma: the learner's discount, for ``shaping="potential"`` (required there, refused otherwise).
+        info_embedding: put the frame's image embedding (float32, the backbone's dimension) in ``info["embedding"]``
+            at reset and every step (VLM modes; stacked by vector envs), for training-side reward learners;
+            the stage texts' and goal images' embeddings are :attr:`stage_embeddings`.
         **reward_params: ``rho``, ``alpha``, ``quantile``, ``kappa``, ``stage_threshold``,
             ``patience``, ``calibration_steps``.
     """
@@ -203,6 +207,7 @@ class MarvlEnv(gym.Env):
         task_reward: str = "success",
         shaping: str = "absolute",
         gamma: float | None = None,
+        info_embedding: bool = False,
         id_camera: str | None = None,
         **reward_params: Any,
     ) -> None:
@@ -261,6 +266,7 @@ class MarvlEnv(gym.Env):
             task_reward=task_reward,
             shaping=shaping,
             gamma=gamma,
+            info_embedding=info_embedding,
             id_camera=id_camera,
             **reward_params,
         )
@@ -277,6 +283,7 @@ class MarvlEnv(gym.Env):
         self.pybullet_renderer = pybullet_renderer
         self.mode: RewardMode = get_mode(reward or reg.reward.get("mode", "marvl"))  # before building a simulator
         self.task_reward = check_task_reward(task_reward)
+        self.info_embedding = check_info_embedding(info_embedding, self.mode)
         self.shaping = Shaping.of(shaping, gamma, self.mode)
         encoder = None
         if self.mode.uses_vlm:  # built first: "auto" renders at the size the encoder consumes
@@ -383,12 +390,24 @@ class MarvlEnv(gym.Env):
             self._frame = self.sim.render()
             info.update(self.reward_model.reset(self._frame, episode_seed, layout=self._drawn_layout(episode_seed)))
             self._potential = self.reward_model.start_value()
+            if self.info_embedding:
+                info["embedding"] = self.reward_model.pipeline.start_of(0).astype(np.float32)
         elif self.state_reward is not None:
             signals = self.sim.signals()
             info.update(self.state_reward.reset(signals, self._drawn_layout(episode_seed)))
             self._potential = self.state_reward.value(signals)
         info.update(task_reward=self.task_reward, shaping=self.shaping.name)
         return obs, info
+
+    @property
+    def stage_embeddings(self) -> StageEmbeddings:
+        """What a VLM mode compares frames with (unit-norm float rows): ``texts`` (K, D) (one per stage; the
+        instruction for single-stage modes), ``goals`` (K, D) (the goal images, this episode's for
+        ``goal_mode="episode"``) and ``baseline`` (D,); copies, so a learner cannot change the env's reward."""
+        if self.reward_model is None:
+            raise MarvlError(f"reward={self.mode.name!r} encodes nothing: stage embeddings exist for VLM modes only")
+        emb = self.reward_model.pipeline.emb
+        return StageEmbeddings(texts=emb.texts.copy(), goals=emb.goals.copy(), baseline=emb.baseline.copy())
 
     def _drawn_layout(self, episode_seed: int) -> str:
         """The layout this episode shows, as calibration keys name it: ``episode`` (a new one every episode) or
@@ -433,6 +452,8 @@ class MarvlEnv(gym.Env):
             if self.reward_model is not None:
                 assert embedding is not None
                 r_vlm, diagnostics = self.reward_model.step(embedding)
+                if self.info_embedding:  # computed anyway: a learner's own reward model can use it (FuRL, ...)
+                    info["embedding"] = np.array(embedding, dtype=np.float32)
             else:
                 assert self.state_reward is not None
                 r_vlm, diagnostics = self.state_reward.step(self.sim.signals())
@@ -514,6 +535,17 @@ class MarvlEnv(gym.Env):
             self._np_random = rng
         if "thresholds" in state and self.reward_model is not None:
             self.reward_model.load_thresholds_state(state["thresholds"])
+
+
+def check_info_embedding(info_embedding: Any, mode: RewardMode) -> bool:
+    if not isinstance(info_embedding, (bool, np.bool_)):
+        raise MarvlError(f"info_embedding={info_embedding!r}: expected True or False")
+    if info_embedding and not mode.uses_vlm:
+        raise MarvlError(
+            f"info_embedding=True needs a reward mode that encodes frames; reward={mode.name!r} encodes none "
+            "(use e.g. reward='marvl', or a VLM mode with rho=0 to train on the task reward alone)"
+        )
+    return bool(info_embedding)
 
 
 def layout_for(env_id: str, goal_observation: str | None = None, layout: str | None = None) -> str:
