@@ -31,9 +31,9 @@ import numpy as np
 from marvl_envs.plotting import subplots
 
 ROOT = Path(__file__).resolve().parent.parent
-MODE_ORDER = ("sparse", "dense", "marvl", "clip", "marvl-no-cts")
+MODE_ORDER = ("sparse", "dense", "progress", "marvl-state", "marvl", "clip", "marvl-no-cts")
 COLOURS = {"sparse": "tab:gray", "dense": "tab:green", "marvl": "tab:blue", "clip": "tab:orange",
-           "marvl-no-cts": "tab:purple"}  # fmt: skip
+           "marvl-no-cts": "tab:purple", "progress": "tab:olive", "marvl-state": "tab:cyan"}  # fmt: skip
 
 
 def read(path: Path, algo: str | None = None) -> dict[tuple[str, str], dict[str, dict[int, dict[int, float]]]]:
@@ -50,14 +50,29 @@ def read(path: Path, algo: str | None = None) -> dict[tuple[str, str], dict[str,
     if algo is not None and algo not in algos:
         raise SystemExit(f"{path} has no rows of --algo {algo!r}; it has {algos}")
     layouts: dict[tuple[str, str], set[str]] = defaultdict(set)
+    conventions: dict[tuple[str, str], set[str]] = defaultdict(set)
+    rows = [r for r in rows if algo is None or r["algo"] == algo]
+    backbones: dict[str, set[str]] = defaultdict(set)  # per mode, over the file
     for r in rows:
-        if algo is None or r["algo"] == algo:
-            runs[(r["task"], r["camera"])][r["mode"]][int(r["seed"])][int(r["step"])] = float(r["success_rate"])
-            layouts[(r["task"], r["camera"])].add(r.get("layout") or "episode")  # files before the column: episode
+        backbones[r["mode"]].add(r.get("backbone") or "")
+    for r in rows:
+        cell = (r["task"], r["camera"])
+        runs[cell][line_name(r, backbones)][int(r["seed"])][int(r["step"])] = float(r["success_rate"])
+        layouts[cell].add(r.get("layout") or "episode")  # files before the column: episode
+        conventions[cell].add(r.get("task_reward") or "success")  # files before the column: 1/0
     mixed = {label(*cell): sorted(v) for cell, v in layouts.items() if len(v) > 1}
     if mixed:  # a fixed layout and per-episode layouts are different tasks: never one curve
         raise SystemExit(f"{path} mixes task layouts in one panel {mixed}; keep each layout's rows in its own file")
+    mixed = {label(*cell): sorted(v) for cell, v in conventions.items() if len(v) > 1}
+    if mixed:  # -1/0 and 1/0 task rewards are different experiments (SAC explores differently): never one panel
+        raise SystemExit(f"{path} mixes task reward conventions in one panel {mixed}; keep each in its own file")
     return runs
+
+
+def line_name(row: dict[str, str], backbones: dict[str, set[str]]) -> str:
+    """A curve's name: the mode, and its backbone where the file has the mode with several (``marvl [mini-v2]``)."""
+    mode = row["mode"]
+    return f"{mode} [{row['backbone']}]" if len(backbones[mode]) > 1 else mode
 
 
 def common_curve(seeds: dict[int, dict[int, float]]) -> tuple[np.ndarray, np.ndarray]:
@@ -112,7 +127,8 @@ def seed_summary(curve: dict[int, float], budget: int) -> str:
 
 
 def mode_rank(mode: str) -> tuple[int, str]:
-    return (MODE_ORDER.index(mode) if mode in MODE_ORDER else 99, mode)
+    base = mode.split(" [", 1)[0]  # "marvl [mini-v2]" sorts with marvl
+    return (MODE_ORDER.index(base) if base in MODE_ORDER else 99, mode)
 
 
 def panel_order(runs: dict[tuple[str, str], Any]) -> list[tuple[str, str]]:
@@ -182,8 +198,8 @@ def label(task: str, camera: str) -> str:
 DEFAULT_TITLE = "sbx SAC (paper settings), backbone mini, Meta-World goal hidden (one layout per seed)"
 # Modes that draw the same curve (0 throughout, say) must all stay visible: each one drawn later (MODE_ORDER)
 # is thinner or dashed, so the lines beneath it show at its edges or through its gaps.
-LINES = {"sparse": ("-", 3.6), "dense": ("-", 2.8), "marvl": ("-", 2.0), "clip": ("--", 1.5),
-         "marvl-no-cts": (":", 1.5)}  # fmt: skip
+LINES = {"sparse": ("-", 3.6), "dense": ("-", 2.8), "progress": ("-", 2.4), "marvl-state": ("--", 2.2),
+         "marvl": ("-", 2.0), "clip": ("--", 1.5), "marvl-no-cts": (":", 1.5)}  # fmt: skip
 
 
 def draw(
@@ -213,8 +229,8 @@ def draw(
                 continue
             mean = values.mean(axis=0)
             lo, hi = bootstrap_band(values)
-            colour = COLOURS.get(mode)
-            style, width = LINES.get(mode, ("-", 1.5))
+            colour = COLOURS.get(mode)  # a backbone-qualified line ("marvl [mini-v2]") gets the next free colour
+            style, width = LINES.get(mode.split(" [", 1)[0], ("-", 1.5))
             ax.plot(curve_steps, mean, color=colour, linestyle=style, linewidth=width, label=f"{mode} ({len(values)})")
             ax.fill_between(curve_steps, lo, hi, color=colour, alpha=0.2)
         ax.set_title(label(*key), fontsize=9)

@@ -360,3 +360,27 @@ def test_runs_in_another_task_reward_convention_are_other_cells(tmp_path):
     with results.open() as f:
         rows = list(csv.DictReader(f))
     assert {(r["task_reward"], r["backbone"]) for r in rows} == {("success", "-"), ("success-1", "-")}
+
+
+def test_plot_keeps_conventions_apart_and_names_a_modes_backbones(tmp_path):
+    plot = load_example("plot_rl")
+    cols = ("task", "camera", "mode", "algo", "seed", "step", "success_rate", "goal_obs", "layout", "task_reward",
+            "backbone")  # fmt: skip
+    base = {"task": "reach", "camera": "default", "algo": "sbx-sac", "seed": 0, "goal_obs": "hidden",
+            "layout": "fixed", "task_reward": "success-1"}  # fmt: skip
+    marvl = [base | {"mode": "marvl", "backbone": b, "step": s, "success_rate": 0.0} for b in ("mini", "mini-v2")
+             for s in (0, 5000)]  # fmt: skip
+    rows = [*marvl, base | {"mode": "sparse", "backbone": "-", "step": 0, "success_rate": 0.0}]
+    path = tmp_path / "r.csv"
+    with path.open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=cols)
+        writer.writeheader()
+        writer.writerows(rows)
+    assert set(plot.read(path)[("reach", "default")]) == {"marvl [mini]", "marvl [mini-v2]", "sparse"}
+    rows.append(base | {"mode": "sparse", "backbone": "-", "step": 0, "success_rate": 0.0, "task_reward": "success"})
+    with path.open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=cols)
+        writer.writeheader()
+        writer.writerows(rows)
+    with pytest.raises(SystemExit, match="mixes task reward conventions"):
+        plot.read(path)
