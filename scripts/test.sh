@@ -6,6 +6,7 @@ bash scripts/setup.sh
 .venv/bin/ruff check marvl_envs tests tools bench examples
 .venv/bin/ruff format --check marvl_envs tests tools bench examples
 .venv/bin/mypy
+bash scripts/docs.sh  # the docs site: built offline, warnings (a broken link inside it too) as errors
 .venv/bin/pytest -q -p no:cacheprovider --durations=20 "$@"
 # the docstring examples (marvl_envs.rllib needs ray: its pass is below)
 .venv/bin/pytest -q -p no:cacheprovider --doctest-modules marvl_envs --ignore=marvl_envs/rllib.py
