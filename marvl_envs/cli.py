@@ -160,16 +160,23 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 def cmd_eval_reward(args: argparse.Namespace) -> int:
-    from marvl_envs.training.evaluation import PAPER_TASKS, evaluate_reward
-    from marvl_envs.training.evaluation.report import summary_table
+    from marvl_envs.training.evaluation import DEFAULT_MODES, PAPER_TASKS, evaluate_reward
+    from marvl_envs.training.evaluation.failures import DEFAULT_SIGMAS, HOVER_STEPS, MODE_METRICS, parse_kinds
+    from marvl_envs.training.evaluation.report import failure_table, summary_table
 
     tasks = list(PAPER_TASKS) if args.tasks == ["paper"] else args.tasks
+    kinds = parse_kinds(args.failures)  # before any work: an unknown kind is refused by name
+    hover_steps = HOVER_STEPS if args.hover_steps is None else (args.hover_steps or None)  # 0: to the episode end
     result = evaluate_reward(
         args.backbone, tasks, args.cameras, args.seeds, args.out, calibration_steps=args.calibration_steps,
         held_out_cameras=args.held_out_cameras, image_size=args.image_size, render_quality=args.render_quality,
-        pybullet_renderer=args.pybullet_renderer,
+        pybullet_renderer=args.pybullet_renderer, modes=args.modes or DEFAULT_MODES, failure_kinds=kinds,
+        noise_sigmas=args.noise_sigmas or DEFAULT_SIGMAS, hover_steps=hover_steps,
     )  # fmt: skip
     print(summary_table(result))
+    if kinds:
+        for metric in MODE_METRICS:
+            print(f"\n{metric}:\n{failure_table(result, metric)}")
     print(f"wrote {args.out / 'eval.json'} and figures under {args.out}")
     return 0
 
@@ -348,6 +355,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--held-out-cameras", nargs="+", help="cameras reported separately (e.g. the backbone's held-out)")
     p.add_argument("--seeds", nargs="+", type=int, default=[100, 101, 102], help="oracle seeds (held out)")
     p.add_argument("--calibration-steps", type=int, default=500)
+    p.add_argument("--modes", nargs="+", help="reward modes to score (default: clip vlmrm tdp tdp+cts marvl)")
+    p.add_argument(
+        "--failures", nargs="+", default=["none"], metavar="KIND",
+        help="failure rollouts to add and score (hover gate, saturation, Kendall order, reversed/static VOC, "
+        "stage AUPRC): 'all' (about 2.3x the run time), 'none' (default), or any of: noisy hover stop-short "
+        "reversed static",
+    )  # fmt: skip
+    p.add_argument("--noise-sigmas", nargs="+", type=float, help="noisy expert's noise std (default: 0.3 0.5 1.0)")
+    p.add_argument(
+        "--hover-steps", type=int, help="zero-action steps of hover/stop-short rollouts (default 100; 0: to the end)"
+    )
     p.add_argument(
         "--image-size", type=_image_side, metavar="PX|auto",
         help="render square frames of this side (default: the suite's, 224); auto: the RL env's frame for the "

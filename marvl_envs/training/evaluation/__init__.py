@@ -12,10 +12,15 @@ pipeline per mode (the env's own ``RewardPipeline`` and stage embeddings):
    (ungated: r_vlm scaled to its oracle range) above 0.5 on steps without task progress;
 4. **camera switch** along the same oracle rollouts: the camera cycles through the task's cameras every
    ``switch_every`` steps (paper Appendix E.2) and the curve is compared with the fixed-camera one;
-5. **separability**: cos(final goal image, instruction) over tasks, per camera, with top-1 accuracy.
+5. **separability**: cos(final goal image, instruction) over tasks, per camera, with top-1 accuracy;
+6. **failures** (``failure_kinds``, off by default: about 3x the rendering): rollouts that fail on purpose
+   (noisy expert, hover after each stage, stop-short, reversed and static videos) scored with VOC, pooled
+   Spearman with the dense reward, hover gate, saturation ratio, Kendall order of the kinds, reversed/static
+   VOC, stage-advance precision/recall and goal-similarity AUPRC
+   (definitions in :mod:`marvl_envs.training.evaluation.failures`); summary in ``failure_summary``.
 
 Writes ``out_dir/eval.json`` and PNGs (``curves-<task>.png``, ``spearman.png``, ``switch-<task>.png``,
-``similarity-<camera>.png``).
+``similarity-<camera>.png``; with failures, ``failures-<task>.png``).
 
 Example:
     >>> from pathlib import Path
@@ -32,6 +37,7 @@ from pathlib import Path
 from typing import Any
 
 from marvl_envs import catalog
+from marvl_envs.training.evaluation.failures import DEFAULT_SIGMAS, HOVER_STEPS, FailureConfig
 from marvl_envs.training.evaluation.report import summary_table
 
 DEFAULT_MODES = ("clip", "vlmrm", "tdp", "tdp+cts", "marvl")
@@ -81,6 +87,9 @@ def evaluate_reward(
     pybullet_renderer: str | None = None,
     figures: bool = True,
     progress: bool = True,
+    failure_kinds: Sequence[str] = (),
+    noise_sigmas: Sequence[float] = DEFAULT_SIGMAS,
+    hover_steps: int | None = HOVER_STEPS,
 ) -> dict[str, Any]:
     """Evaluate every reward mode of ``backbone`` on ``tasks`` x ``cameras`` x ``seeds``; see the module doc.
 
@@ -98,6 +107,10 @@ def evaluate_reward(
         render_quality: the envs' ``render_quality`` (default: the env default, ``fast``); MuJoCo suites only.
         pybullet_renderer: the envs' ``pybullet_renderer`` (default: the suite's, ``tiny``); PyBullet suites only.
         figures: write the PNGs (eval.json is always written).
+        failure_kinds: the failure rollouts to add (:data:`~marvl_envs.training.evaluation.failures.KINDS`;
+            empty: none, the evaluation as before); the expert and random episodes are the harness's own.
+        noise_sigmas: the noisy expert's noise levels (std of the Gaussian added to each action).
+        hover_steps: zero-action steps of the hover and stop-short rollouts (None: to the episode limit).
 
     Returns the dict written to ``out_dir/eval.json``.
     """
@@ -110,7 +123,7 @@ def evaluate_reward(
     from marvl_envs.reward.modes import MODES, resolve_params
     from marvl_envs.sim import SimOptions, backend
     from marvl_envs.training.evaluation.harness import evaluate_task, separability
-    from marvl_envs.training.evaluation.report import summarise, versions, write_json
+    from marvl_envs.training.evaluation.report import summarise, summarise_failures, versions, write_json
 
     t0 = time.perf_counter()
     reg = catalog.registry()
@@ -128,6 +141,8 @@ def evaluate_reward(
         sim_backend = backend(reg.suites[reg.tasks[t].suite].backend)
         sim_backend.check_options(SimOptions(pybullet_renderer=pybullet_renderer))
         sim_backend.check_render_quality(render_quality)
+    kinds = tuple(dict.fromkeys(failure_kinds))
+    failures = FailureConfig(kinds, tuple(noise_sigmas), hover_steps) if kinds else None
     if any(calibration_seed <= s < calibration_seed + calibration_steps for s in seeds):
         raise MarvlError(f"calibration seeds from {calibration_seed} overlap the evaluated seeds {list(seeds)}")
     spec = resolve_backbone(backbone)
@@ -161,6 +176,7 @@ def evaluate_reward(
                     image_size,
                     render_quality,
                     pybullet_renderer,
+                    failures,
                 )
             outer.update()
     all_cameras = list(dict.fromkeys(c for cams in task_cameras.values() for c in cams))
@@ -188,7 +204,11 @@ def evaluate_reward(
         "per_task": per_task,
         "separability": sep,
         "summary": summarise(per_task, [*modes, "dense"]),
+        "failures": failures.as_dict() if failures else None,
     }
+    if failures:
+        suites = {t: reg.tasks[t].suite for t in tasks}
+        result["failure_summary"] = summarise_failures(per_task, [*modes, "dense"], suites)
     if figures:
         result["figures"] = _figures(result, out_dir)
     result["runtime_s"] = round(time.perf_counter() - t0, 1)
@@ -205,6 +225,9 @@ def _figures(result: dict[str, Any], out_dir: Path) -> list[str]:
         trace = res["traces"][cam]
         written.append(F.reward_curves(task, cam, trace, result["backbone"], out_dir / f"curves-{task}.png"))
         written.append(F.switch_curves(task, cam, trace, result["switch_every"], out_dir / f"switch-{task}.png"))
+        if "failures" in res:
+            lines = res["failures"]["traces"][cam]
+            written.append(F.failure_curves(task, cam, lines, result["backbone"], out_dir / f"failures-{task}.png"))
     modes = [*result["modes"], "dense"]
     table: dict[str, dict[str, float]] = {}
     summary = result["summary"]
@@ -223,6 +246,8 @@ def _figures(result: dict[str, Any], out_dir: Path) -> list[str]:
 
 
 def _definitions() -> dict[str, str]:
+    from marvl_envs.training.evaluation.failures import definitions as failure_definitions
+
     return {
         "time_progress": "min(t / first_success_step, 1) for steps t = 1..N of an oracle episode (1 after success)",
         "dense_progress": "the backend's dense reward info['dense_reward'] at each step",
@@ -239,7 +264,8 @@ def _definitions() -> dict[str, str]:
         "relative = mean / range(r_fixed), Pearson correlation, Spearman of r_switch with time progress",
         "separability": "cos(final goal image of task i, instruction of task j); top-1 = argmax on the diagonal",
         "episodes": "oracle: until first success + 10 steps or the episode limit; calibration: random actions",
+        **failure_definitions(),
     }
 
 
-__all__ = ["DEFAULT_MODES", "PAPER_TASKS", "evaluate_reward", "summary_table"]
+__all__ = ["DEFAULT_MODES", "PAPER_TASKS", "FailureConfig", "evaluate_reward", "summary_table"]

@@ -104,3 +104,52 @@ def similarity_heatmap(sep: dict[str, Any], camera: str, backbone: str, path: Pa
     fig.tight_layout()
     fig.savefig(path, dpi=80)
     return path
+
+
+KIND_STYLES = {  # colour and line style per rollout kind
+    "expert": ("k", "-"),
+    "noisy": ("tab:blue", "-"),
+    "hover": ("tab:orange", "-"),
+    "stop-short": ("tab:red", "-"),
+    "reversed": ("tab:purple", "--"),
+    "static": ("tab:gray", "--"),
+    "random": ("tab:green", ":"),
+}
+
+
+def failure_curves(task: str, camera: str, trace: dict[str, Any], backbone: str, path: Path) -> Path:
+    """One page per task: a panel per mode (and the dense reward), one line per rollout kind (first seed)."""
+    lines = trace["lines"]
+    modes = [*next(iter(lines.values()))["modes"], "dense"]
+    cols = min(3, len(modes))
+    rows = -(-len(modes) // cols)
+    fig, axes = subplots(rows, cols, figsize=(4.2 * cols, 2.9 * rows), squeeze=False)
+    for ax, mode in zip(axes.flat, modes, strict=False):
+        for label, line in lines.items():
+            y = line["dense"] if mode == "dense" else line["modes"][mode]
+            if y is None:
+                continue
+            colour, style = KIND_STYLES[line["kind"]]
+            shade = _shade(label, line["kind"], lines)
+            ax.plot(np.arange(1, len(y) + 1), y, color=colour, ls=style, alpha=shade, lw=1.2, label=label)
+        if trace["first_success"] is not None:
+            ax.axvline(trace["first_success"], color="k", ls=":", lw=0.8)
+        ax.set_title(mode if mode != "dense" else "dense reward (reference)", fontsize=9)
+        ax.set_xlabel("step", fontsize=8)
+        ax.tick_params(labelsize=7)
+    for ax in list(axes.flat)[len(modes) :]:
+        ax.axis("off")
+    axes.flat[0].legend(fontsize=6, loc="best")
+    fig.suptitle(
+        f"{task} / {camera} / {backbone}, seed {trace['seed']}: r_vlm per rollout kind (dotted: expert's success)",
+        fontsize=9,
+    )
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    return path
+
+
+def _shade(label: str, kind: str, lines: dict[str, Any]) -> float:
+    """Lighter lines for the later members of a kind (noise levels, hover stages)."""
+    same = [name for name, line in lines.items() if line["kind"] == kind]
+    return 1.0 - 0.5 * same.index(label) / max(1, len(same) - 1) if len(same) > 1 else 1.0

@@ -11,7 +11,8 @@ import numpy as np
 import marvl_envs.training.evaluation.metrics as M
 from marvl_envs import catalog
 from marvl_envs.reward.modes import MODES, RewardParams
-from marvl_envs.specs import CameraSpec
+from marvl_envs.specs import CameraSpec, TaskSpec
+from marvl_envs.training.evaluation.failures import FailureConfig, episode_records, failure_rollouts, score_camera
 from marvl_envs.training.evaluation.rollouts import CameraReward, Curve, Episode, run_episode, switch_camera
 
 EXTRA_AFTER_SUCCESS = 10  # oracle episodes end this many steps after the first success
@@ -78,8 +79,12 @@ def evaluate_task(
     image_size: int | str | None = None,
     render_quality: str | None = None,
     pybullet_renderer: str | None = None,
+    failures: FailureConfig | None = None,
 ) -> dict[str, Any]:
-    """Every metric of one task over ``cameras`` x ``seeds``; also the first seed's curves (``traces``)."""
+    """Every metric of one task over ``cameras`` x ``seeds``; also the first seed's curves (``traces``).
+
+    ``failures``: also roll its failure kinds from every oracle episode and score them (``result["failures"]``).
+    """
     from marvl_envs.env import MarvlEnv, check_image_size, resolve_image_size
 
     reg = catalog.registry()
@@ -120,6 +125,8 @@ def evaluate_task(
         random_eps = [
             run_episode(env, encoder, s, "random", lambda t: rand_cams, random_steps, None, on_step) for s in seeds
         ]
+        # 4. failure rollouts (noisy, hover, stop-short) from each oracle episode, on the evaluated cameras
+        rolled = failure_rollouts(env, encoder, oracle, rand_cams, failures, on_step) if failures is not None else {}
         backend = env.sim.backend_version()
     finally:
         env.close()
@@ -150,7 +157,29 @@ def evaluate_task(
         result["cameras"][c], result["traces"][c] = _camera_metrics(
             rewards[c], modes, oracle, random_eps, cycles[c], switch_every, c in held_out
         )
+    if failures is not None:
+        result["failures"] = _failure_metrics(
+            rewards, encoder, env.task_spec, modes, {"expert": oracle, "random": random_eps, **rolled}, failures, result
+        )
     return result
+
+
+def _failure_metrics(
+    rewards: dict[str, CameraReward],
+    encoder: Any,
+    task: TaskSpec,
+    modes: Sequence[str],
+    episodes: dict[str, list[Episode]],
+    config: FailureConfig,
+    result: dict[str, Any],
+) -> dict[str, Any]:
+    out: dict[str, Any] = {"episodes": episode_records({k: v for k, v in episodes.items() if k != "expert"})}
+    out["cameras"], out["traces"] = {}, {}
+    for c, reward in rewards.items():
+        out["cameras"][c], out["traces"][c] = score_camera(
+            reward, encoder, task, modes, episodes, config.kinds, result["cameras"][c]
+        )
+    return out
 
 
 def _camera_metrics(

@@ -13,6 +13,19 @@ Definitions (also written into ``eval.json`` under ``definitions``):
   the episode's first-step value, and no success), the fraction whose reward value is above 0.5.
 - **switch variation**: mean |r_switch - r_fixed| along the same trajectory, its value relative to the
   fixed curve's range, and the Pearson correlation of the two curves.
+
+Failure-aware metrics (how they are applied to rollouts: :mod:`marvl_envs.training.evaluation.failures`):
+
+- **VOC of a video** (value-order correlation, GVL): Spearman of the reward with the step index 1..N.
+- **hover gate**: mean stage reward on hovering frames / mean stage reward on frames where the stage is done.
+- **saturation ratio**: the first step at which the reward has covered 95% of the way from its episode minimum
+  to its episode maximum, divided by the step of first success (< 1: the reward saturates before success).
+- **Kendall order**: Kendall's tau-b of per-episode values against their intended quality ranks.
+- **average precision** (AUPRC): sum over the distinct score thresholds, highest first, of
+  (recall_i - recall_{i-1}) * precision_i (scikit-learn's ``average_precision_score``).
+- **stage-advance precision / recall**: of the stage tracker's advances out of stage k, the fraction made at a
+  step where stage k's condition had held (at that step or before); of the episodes where stage k's condition
+  held at some step, the fraction with such a correct advance out of stage k.
 """
 
 from __future__ import annotations
@@ -148,3 +161,103 @@ def nanmean(values: list[float] | np.ndarray) -> float:
     v = _f64(values) if len(values) else np.zeros(0)
     v = v[np.isfinite(v)]
     return float(v.mean()) if len(v) else math.nan
+
+
+def video_voc(reward: ArrayLike) -> float:
+    """Spearman of a reward with its step index 1..N (GVL's value-order correlation); 0.0 for a flat reward."""
+    r = _f64(reward)
+    return spearman(r, np.arange(1, len(r) + 1, dtype=np.float64))
+
+
+def hover_gate(hovering: ArrayLike, done: ArrayLike) -> float:
+    """mean(hovering) / mean(done): what stalling in a stage earns relative to finishing it (NaN if undefined)."""
+    h, d = _f64(hovering), _f64(done)
+    if len(h) == 0 or len(d) == 0 or not d.mean() > 0:
+        return math.nan
+    return float(h.mean() / d.mean())
+
+
+def saturation_step(reward: ArrayLike, level: float = 0.95) -> int | None:
+    """First step (1-based) where ``reward`` has covered ``level`` of its episode range; None if it is flat."""
+    r = _f64(reward)
+    if len(r) == 0 or not np.all(np.isfinite(r)) or np.ptp(r) == 0:
+        return None
+    low, span = float(r.min()), float(np.ptp(r))
+    return int(np.flatnonzero(r - low >= level * span - 1e-12 * span)[0]) + 1
+
+
+def saturation_ratio(reward: ArrayLike, first_success: int | None, level: float = 0.95) -> float:
+    """``saturation_step(reward) / first_success`` (NaN for a flat reward or an episode without success)."""
+    step = saturation_step(reward, level)
+    if step is None or first_success is None:
+        return math.nan
+    return step / float(first_success)
+
+
+def kendall_order(values: ArrayLike, ranks: ArrayLike) -> float:
+    """Kendall's tau-b of ``values`` with ``ranks`` (ties allowed); 0.0 for constant values, NaN if undefined."""
+    v, k = _f64(values), _f64(ranks)
+    if v.shape != k.shape:
+        raise ValueError(f"values and ranks differ in length: {v.shape} vs {k.shape}")
+    if len(v) < 2 or np.ptp(k) == 0 or not np.all(np.isfinite(v)):
+        return math.nan
+    if np.ptp(v) == 0:
+        return 0.0
+    from scipy.stats import kendalltau
+
+    return float(kendalltau(v, k).statistic)
+
+
+def average_precision(scores: ArrayLike, labels: ArrayLike) -> float:
+    """Area under the precision-recall curve as average precision (NaN without a positive label)."""
+    s = _f64(scores)
+    y = np.asarray(labels, dtype=bool).reshape(-1)
+    if s.shape != y.shape:
+        raise ValueError(f"scores and labels differ in length: {s.shape} vs {y.shape}")
+    if not y.any():
+        return math.nan
+    order = np.argsort(-s, kind="mergesort")
+    s, y = s[order], y[order]
+    last_of_group = np.r_[np.flatnonzero(np.diff(s) != 0), len(s) - 1]  # one threshold per distinct score
+    tp = np.cumsum(y)[last_of_group].astype(np.float64)
+    precision = tp / (last_of_group + 1)
+    recall = tp / tp[-1]
+    return float(np.sum(np.diff(np.r_[0.0, recall]) * precision))
+
+
+def stage_advance_counts(stage: ArrayLike, advanced: ArrayLike, holds: ArrayLike) -> list[dict[str, int]]:
+    """Per non-final stage k of one episode: the tracker's advances out of k, how many were correct, whether
+    k's condition was ever reached, and whether a correct advance out of k happened (see the module doc).
+
+    ``stage[t-1]``: the tracker's stage while scoring step t; ``advanced[t-1]``: it moved on after step t;
+    ``holds[t-1, k]``: stage k's condition holds at step t.
+    """
+    st = np.asarray(stage, dtype=np.int64).reshape(-1)
+    adv = np.asarray(advanced, dtype=bool).reshape(-1)
+    h = np.asarray(holds, dtype=bool)
+    if h.ndim != 2 or h.shape[0] != len(st) or len(adv) != len(st):
+        raise ValueError(f"stage {st.shape}, advanced {adv.shape} and holds {h.shape} disagree")
+    held_by = np.maximum.accumulate(h, axis=0) if len(st) else h
+    out = []
+    for k in range(h.shape[1] - 1):
+        events = adv & (st == k)
+        correct = events & held_by[:, k]
+        reached = bool(held_by[-1, k]) if len(st) else False
+        out.append(
+            {"advances": int(events.sum()), "correct": int(correct.sum()), "reached": int(reached),
+             "recalled": int(reached and bool(correct.any()))}
+        )  # fmt: skip
+    return out
+
+
+def precision_recall(counts: list[list[dict[str, int]]]) -> dict[str, float]:
+    """Pool :func:`stage_advance_counts` over episodes (and stages): precision and recall of the advances."""
+    flat = [c for episode in counts for c in episode]
+    advances, correct = sum(c["advances"] for c in flat), sum(c["correct"] for c in flat)
+    reached, recalled = sum(c["reached"] for c in flat), sum(c["recalled"] for c in flat)
+    return {
+        "precision": correct / advances if advances else math.nan,
+        "recall": recalled / reached if reached else math.nan,
+        "advances": advances,
+        "reached": reached,
+    }

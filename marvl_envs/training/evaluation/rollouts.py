@@ -10,7 +10,7 @@ rollout gives every mode's reward and the rendering + encoding cost is paid once
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -53,6 +53,8 @@ class Episode:
     """One rollout: per-step backend signals and the embeddings of every rendered frame.
 
     Step t = 0 is the reset frame; t = 1..N the frames after each action (``dense[t-1]`` belongs to step t).
+    ``holds[t-1, k]``: the registry condition ``task.stages[k].until`` holds in the simulator's state at step t;
+    ``actions[t-1]``: the action that led to step t (replayed by the failure rollouts).
     """
 
     seed: int
@@ -60,6 +62,9 @@ class Episode:
     dense: np.ndarray  # (N,)
     success: np.ndarray  # (N,) bool
     emb: dict[str, dict[int, np.ndarray]]  # camera name -> step -> (D,)
+    holds: np.ndarray = field(default_factory=lambda: np.zeros((0, 0), dtype=bool))  # (N, K) bool
+    actions: np.ndarray = field(default_factory=lambda: np.zeros((0, 0), dtype=np.float32))  # (N, A)
+    meta: dict[str, Any] = field(default_factory=dict)  # e.g. a failure rollout's sigma or freeze step
 
     @property
     def n_steps(self) -> int:
@@ -68,6 +73,11 @@ class Episode:
     @property
     def first_success(self) -> int | None:
         hits = np.flatnonzero(self.success)
+        return int(hits[0]) + 1 if len(hits) else None
+
+    def first_hold(self, stage: int) -> int | None:
+        """The first step (1-based) at which stage ``stage``'s condition holds; None if it never does."""
+        hits = np.flatnonzero(self.holds[:, stage]) if self.holds.size else np.zeros(0, dtype=np.int64)
         return int(hits[0]) + 1 if len(hits) else None
 
     def sequence(self, camera: str) -> np.ndarray:
@@ -103,23 +113,53 @@ def run_episode(
     """
     if policy not in ("oracle", "random"):
         raise ValueError(f"policy must be 'oracle' or 'random', got {policy!r}")
-    env.reset(seed=seed)
-    sim = env.sim
-    if policy == "oracle":
-        act = sim.make_oracle()
-    else:
+
+    def make_actor(env: Any) -> Callable[[int], np.ndarray]:
+        if policy == "oracle":
+            expert = env.sim.make_oracle()
+            return lambda t: expert()
         env.action_space.seed(seed)
-        act = env.action_space.sample
+        return lambda t: env.action_space.sample()
+
+    return run_actions(env, encoder, seed, policy, make_actor, cameras_at, max_steps, extra_after_success, on_step)
+
+
+def run_actions(
+    env: Any,
+    encoder: Any,
+    seed: int,
+    policy: str,
+    make_actor: Callable[[Any], Callable[[int], np.ndarray]],
+    cameras_at: Callable[[int], Sequence[CameraSpec]],
+    max_steps: int,
+    extra_after_success: int | None = None,
+    on_step: Callable[[], None] | None = None,
+    min_steps: int = 0,
+) -> Episode:
+    """Reset with ``seed``, build the actor (``make_actor(env)`` after the reset), act with ``actor(t)`` at t = 1..
+
+    Stops at the episode's end, after ``max_steps`` steps, or ``extra_after_success`` steps after the first
+    success (when given, and not before ``min_steps`` steps). ``cameras_at`` returning no camera: physics only.
+    """
+    env.reset(seed=seed)
+    sim, stages = env.sim, env.task_spec.stages
+    actor = make_actor(env)
     embedder = Embedder(encoder)
     for cam in cameras_at(0):
         embedder.add(cam.name, 0, sim.render(cam))
     dense: list[float] = []
     success: list[bool] = []
+    holds: list[list[bool]] = []
+    actions: list[np.ndarray] = []
     first: int | None = None
     for t in range(1, max_steps + 1):
-        _, _, terminated, truncated, info = env.step(act())
+        action = np.asarray(actor(t))
+        _, _, terminated, truncated, info = env.step(action)
+        actions.append(action)
         dense.append(float(info["dense_reward"]))
         success.append(bool(info["is_success"]))
+        signals = sim.signals()
+        holds.append([stage.until.holds(signals) for stage in stages])
         if first is None and success[-1]:
             first = t
         for cam in cameras_at(t):
@@ -128,10 +168,18 @@ def run_episode(
             on_step()
         if terminated or truncated:
             break
-        if extra_after_success is not None and first is not None and t >= first + extra_after_success:
+        if extra_after_success is not None and first is not None and t >= max(first + extra_after_success, min_steps):
             break
     embedder.flush()
-    return Episode(seed, policy, np.asarray(dense), np.asarray(success, dtype=bool), embedder.rows)
+    return Episode(
+        seed,
+        policy,
+        np.asarray(dense),
+        np.asarray(success, dtype=bool),
+        embedder.rows,
+        holds=np.asarray(holds, dtype=bool).reshape(len(dense), len(stages)),
+        actions=np.asarray(actions, dtype=np.float32).reshape(len(dense), -1),
+    )
 
 
 def stage_embeddings(encoder: Any, task: TaskSpec, camera: CameraSpec, multi_stage: bool) -> StageEmbeddings:
@@ -152,6 +200,8 @@ class Curve:
     score: np.ndarray
     stage: np.ndarray
     advanced: np.ndarray  # bool: the stage tracker moved on at this step
+    goal_similarity: np.ndarray | None = None  # cos(frame, goal image of the tracker's stage)
+    stage_scores: np.ndarray | None = None  # (N, K) ungated score against every stage (``all_scores=True``)
 
 
 class CameraReward:
@@ -178,24 +228,34 @@ class CameraReward:
     def theta(self, mode: str) -> np.ndarray | None:
         return self.pipelines[mode].theta
 
-    def curve(self, mode: str, seq: np.ndarray, fresh: bool = False) -> Curve:
-        """Replay (N+1, D) embeddings through ``mode``'s pipeline; ``fresh``: a new pipeline, same calibration."""
+    def curve(self, mode: str, seq: np.ndarray, fresh: bool = False, all_scores: bool = False) -> Curve:
+        """Replay (N+1, D) embeddings through ``mode``'s pipeline; ``fresh``: a new pipeline, same calibration.
+
+        ``all_scores``: also record each frame's ungated score against every stage (``Curve.stage_scores``).
+        """
         pipeline = self.pipelines[mode]
         if fresh:
             pipeline = RewardPipeline(pipeline.mode, self.params, pipeline.emb, pipeline.calibrator)
         pipeline.reset(seq[0])
-        out: dict[str, list[Any]] = {k: [] for k in ("r_vlm", "r_stage", "score", "stage", "advanced")}
+        keys = ("r_vlm", "r_stage", "score", "stage", "advanced", "goal_similarity", "stage_scores")
+        out: dict[str, list[Any]] = {k: [] for k in keys}
         for row in seq[1:]:
+            if all_scores:  # before step(): the scores of this frame in the stage it is scored in
+                out["stage_scores"].append(pipeline.scores(row))
             r_vlm, diag = pipeline.step(row)
             out["r_vlm"].append(r_vlm)
             out["r_stage"].append(diag["r_stage"])
             out["score"].append(diag["score"])
             out["stage"].append(diag["stage"])
             out["advanced"].append(diag["stage_advanced"])
+            out["goal_similarity"].append(diag["goal_similarity"])
+        scores = np.asarray(out["stage_scores"], dtype=np.float64).reshape(-1, pipeline.emb.n_stages)
         return Curve(
             r_vlm=np.asarray(out["r_vlm"], dtype=np.float64),
             r_stage=np.asarray(out["r_stage"], dtype=np.float64),
             score=np.asarray(out["score"], dtype=np.float64),
             stage=np.asarray(out["stage"], dtype=np.int64),
             advanced=np.asarray(out["advanced"], dtype=bool),
+            goal_similarity=np.asarray(out["goal_similarity"], dtype=np.float64),
+            stage_scores=scores if all_scores else None,
         )
