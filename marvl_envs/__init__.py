@@ -23,7 +23,7 @@ if os.environ["MUJOCO_GL"] in ("egl", "osmesa"):
 from marvl_envs import catalog
 from marvl_envs.errors import MarvlError, RegistryError, UnknownChoiceError, UnknownOptionError
 
-__version__ = "0.1.0"
+__version__ = "0.1.0"  # the one version source: pyproject.toml reads it ([tool.hatch.version])
 
 catalog.register_builtin()
 

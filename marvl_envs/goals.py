@@ -67,10 +67,13 @@ def read_png(path: Path, what: str) -> np.ndarray:
 
 
 def png_bytes(image: np.ndarray) -> bytes:
+    """Lossless PNG, Pillow's ``optimize`` at zlib level 9: ~4% smaller than its defaults, the same pixels
+    (tools/optimize_goal_pngs.py re-encodes the shipped sets smaller still with oxipng)."""
     from PIL import Image
 
     buf = io.BytesIO()
-    Image.fromarray(np.ascontiguousarray(image, dtype=np.uint8)).save(buf, format="PNG", optimize=False)
+    pixels = np.ascontiguousarray(image, dtype=np.uint8)
+    Image.fromarray(pixels).save(buf, format="PNG", optimize=True, compress_level=9)
     return buf.getvalue()
 
 

@@ -28,3 +28,4 @@ for p in json.load(open(sys.argv[1]))['install']: print(p['metadata']['name'] + 
     .venv/rllib-overlay.json > .venv/rllib-overlay.txt
 .venv/bin/python -m pip install -q --no-deps --upgrade --target .venv/rllib-overlay -r .venv/rllib-overlay.txt
 PYTHONPATH=.venv/rllib-overlay timeout 600 .venv/bin/pytest -q -p no:cacheprovider -m rllib tests/test_rllib.py
+bash scripts/check_wheel.sh  # sdist + wheel built, the wheel installed in a clean venv and smoke-tested
