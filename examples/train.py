@@ -1,6 +1,8 @@
-"""Train SAC / TD3 / CrossQ on a MARVL env with the paper's hyperparameters (Appendix B), in SB3 or sbx (JAX).
+"""Train SAC / TD3 / CrossQ on a MARVL env with the paper's hyperparameters (Appendix B), in SB3 or sbx (JAX);
+or the paper's FuRL-codebase baselines Relay and FuRL with that code's settings (examples/relay.py, furl.py).
 
     python examples/train.py --env MARVL-reach-v0 --reward marvl --backbone mini --steps 100000 --lib sbx
+    python examples/train.py --env MARVL-reach-v0 --algo furl --backbone mini   # or --algo relay
     tensorboard --logdir runs/
 
 - ``--lib sb3`` is the reference implementation (PyTorch); ``--lib sbx`` runs the same algorithms and the
@@ -17,6 +19,10 @@
   run writes ``<run>/done.json`` and is skipped. The episode in progress at the interruption is lost;
   SB3's ``<run>/progress.csv`` keeps its rows up to the checkpoint and goes on after them. A run holds
   ``<run>/.lock`` while it runs: a second run of the same folder is refused.
+- ``--algo relay`` / ``furl``: two SAC agents sharing one buffer (FuRL's code: lr 1e-4, tau 0.01, rho 0.05, the
+  sparse reward ``success-1``); the env runs ``--reward clip`` (default for them) with rho 0, the learner adds
+  rho * its own VLM reward (Relay: the env's r_vlm, stored; FuRL: a learned projection's cosine, per batch).
+  One env (``--n-envs 1``); the VLM agent is the policy evaluated. The same evals.csv, checkpoints and resume.
 - Logs to TensorBoard: SB3's rollout/success_rate and ep_rew_mean, and the reward diagnostics
   (marvl/r_vlm, marvl/score, marvl/stage, marvl/theta, marvl/r_task averaged over the logging interval).
 """
@@ -27,6 +33,7 @@ import argparse
 import contextlib
 import csv
 import fcntl
+import importlib.util
 import io
 import json
 import os
@@ -49,14 +56,15 @@ EVAL_SEED = 10_000  # far from the training episodes' seeds (drawn from the run 
 EVALS_FILE, DONE_FILE, CHECKPOINT_DIR = "evals.csv", "done.json", "checkpoint"
 PROGRESS_FILE, LOCK_FILE = "progress.csv", ".lock"  # SB3's CSV log; held by the run using the folder
 STEP_COLUMN = "time/total_timesteps"  # SB3's step count in progress.csv
+RELAY_ALGOS = ("relay", "furl")  # examples/relay.py, examples/furl.py: the FuRL codebase's baselines
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--env", default="MARVL-drawer-open-v0")
     parser.add_argument("--lib", choices=("sb3", "sbx"), default="sbx")
-    parser.add_argument("--algo", choices=("sac", "td3", "crossq"), default="sac")
-    parser.add_argument("--reward", default="marvl")
+    parser.add_argument("--algo", choices=("sac", "td3", "crossq", *RELAY_ALGOS), default="sac")
+    parser.add_argument("--reward", help="reward mode (default: marvl; clip for relay/furl, the env's r_vlm they use)")
     parser.add_argument("--backbone", default="mini")
     parser.add_argument("--steps", type=int, default=100_000)
     parser.add_argument("--n-envs", type=int, default=1)
@@ -64,8 +72,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--learning-starts", type=int, default=PAPER["learning_starts"])
     parser.add_argument("--calibration", default="auto", help="calibration file, 'auto', or 'online'")
     parser.add_argument(
-        "--task-reward", choices=("success", "success-1"), default="success",
-        help="the sparse task reward's convention: 1/0 (the paper's text) or -1/0 (the paper's code, FuRL's)",
+        "--task-reward", choices=("success", "success-1"),
+        help="the sparse task reward's convention: 1/0 (the paper's text; default) or -1/0 (the paper's code, FuRL's; "
+        "default for relay/furl)",
     )  # fmt: skip
     parser.add_argument(
         "--shaping", choices=("absolute", "potential"), default="absolute",
@@ -102,7 +111,27 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     for flag in ("steps", "eval_every", "eval_episodes", "n_envs"):
         if getattr(args, flag) is not None and getattr(args, flag) < 1:
             parser.error(f"--{flag.replace('_', '-')} must be >= 1")
+    relay_like = args.algo in RELAY_ALGOS
+    if args.reward is None:
+        args.reward = "clip" if relay_like else "marvl"
+    if args.task_reward is None:
+        args.task_reward = "success-1" if relay_like else "success"
+    if relay_like:
+        check_relay_args(parser, args)
     return args
+
+
+def check_relay_args(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    """What relay/furl run with (no marvl_envs import here: parse_args runs before limit_threads)."""
+    if args.algo == "furl" and args.reward != "clip":
+        parser.error("--algo furl learns its own VLM reward from the frames' embeddings: --reward must be clip "
+                     "(its text and goal embeddings: the instruction's and the final goal image's)")  # fmt: skip
+    if args.reward in ("sparse", "dense"):  # the modes without an r_vlm (marvl_envs.reward.modes: not shaped)
+        parser.error(f"--algo relay stores the env's r_vlm: --reward {args.reward} has none (e.g. clip, marvl)")
+    if args.shaping != "absolute":
+        parser.error(f"--algo {args.algo} adds rho * its VLM reward itself (FuRL's code): --shaping must be absolute")
+    if args.n_envs != 1:
+        parser.error(f"--algo {args.algo} runs one env (FuRL's loop): --n-envs must be 1")
 
 
 def resolve_layout_args(args: argparse.Namespace) -> None:
@@ -133,7 +162,23 @@ def run_name(args: argparse.Namespace) -> str:
     return args.name or f"{args.env}-{args.lib}-{args.algo}-{args.reward}-{args.backbone}-s{args.seed}"
 
 
+def example_module(name: str) -> Any:
+    """examples/ is not a package: load ``examples/<name>.py`` once, under a private module name."""
+    key = f"marvl_examples_{name}"
+    if key not in sys.modules:
+        spec = importlib.util.spec_from_file_location(key, Path(__file__).resolve().with_name(f"{name}.py"))
+        assert spec is not None and spec.loader is not None
+        module = importlib.util.module_from_spec(spec)
+        sys.modules[key] = module
+        spec.loader.exec_module(module)
+    return sys.modules[key]
+
+
 def algorithm_class(lib: str, algo: str) -> Any:
+    if algo == "relay":
+        return example_module("relay").Relay  # its agents are sbx's or SB3's SAC (the lib travels in its checkpoint)
+    if algo == "furl":
+        return example_module("furl").FuRL
     if lib == "sbx":
         import sbx
 
@@ -157,6 +202,10 @@ def env_options(args: argparse.Namespace) -> dict[str, Any]:
         options["image_size"] = (args.image_size, args.image_size)
     from marvl_envs.reward.modes import get_mode
 
+    if args.algo in RELAY_ALGOS:
+        options["rho"] = 0.0  # the env's reward is r_task; the learner adds rho * its own VLM reward
+        if args.algo == "furl":
+            options["info_embedding"] = True  # the frame embeddings its projection is trained on
     if get_mode(args.reward).uses_vlm:  # the modes that render and encode (not the state controls)
         options.update(backbone=args.backbone, calibration=None if args.calibration == "online" else args.calibration)
         if args.render_quality:  # frames only exist in the modes that score them
@@ -169,6 +218,11 @@ def build_model(args: argparse.Namespace, venv: Any) -> Any:
     from stable_baselines3.common.noise import NormalActionNoise
 
     act_dim = venv.action_space.shape[0]
+    if args.algo in RELAY_ALGOS:  # FuRL's code's settings (relay.FURL_SAC, relay.RELAY, furl.FURL)
+        return algorithm_class(args.lib, args.algo)(
+            venv, lib=args.lib, seed=args.seed, learning_starts=min(args.learning_starts, args.steps),
+            buffer_size=max(args.steps, 1), stats_window_size=args.stats_window,
+        )  # fmt: skip
     common: dict[str, Any] = dict(
         learning_rate=PAPER["learning_rate"],
         batch_size=PAPER["batch_size"],
