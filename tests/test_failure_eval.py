@@ -81,14 +81,14 @@ def test_stage_advance_precision_and_recall_by_hand() -> None:
     holds[2, 0] = True  # stage 0's condition holds at step 3 only: that advance is right
     holds[6:, 1] = True  # stage 1's from step 7: the advance after step 6 came too early
     counts = M.stage_advance_counts(stage, advanced, holds)
-    assert counts == [
-        {"advances": 1, "correct": 1, "reached": 1, "recalled": 1},
-        {"advances": 1, "correct": 0, "reached": 1, "recalled": 0},
+    assert counts == [  # lags: the advance after step 3 when the condition first held at step 3; after 6 vs 7
+        {"advances": 1, "correct": 1, "reached": 1, "recalled": 1, "lags": [0]},
+        {"advances": 1, "correct": 0, "reached": 1, "recalled": 0, "lags": [-1]},
     ]
     pooled = M.precision_recall([counts])
-    assert (pooled["precision"], pooled["recall"]) == (0.5, 0.5)
+    assert (pooled["precision"], pooled["recall"], pooled["median_lag"]) == (0.5, 0.5, -0.5)
     never = M.precision_recall([M.stage_advance_counts([0, 0], [False, False], np.zeros((2, 2), bool))])
-    assert math.isnan(never["precision"]) and math.isnan(never["recall"])
+    assert math.isnan(never["precision"]) and math.isnan(never["recall"]) and math.isnan(never["median_lag"])
 
 
 # --- per-mode scoring on hand-built curves -------------------------------------------------------------------------
@@ -99,10 +99,12 @@ def _episode(policy: str, holds_final: list[bool], **meta: Any) -> Episode:
     return Episode(1, policy, np.arange(n, dtype=float), holds[:, 1].copy(), {}, holds=holds, meta=dict(meta))
 
 
-def _curve(stage_scores: list[float]) -> Curve:
+def _curve(stage_scores: list[float], multi_stage: bool = True) -> Curve:
+    """A curve whose frames score ``stage_scores`` against the last stage (and 0 against stage 0)."""
     n = len(stage_scores)
     z = np.zeros(n)
-    scores = np.stack([z, np.asarray(stage_scores, dtype=float)], axis=1)  # stage 0, stage 1
+    last = np.asarray(stage_scores, dtype=float)
+    scores = np.stack([z, last], axis=1) if multi_stage else last[:, None]
     return Curve(z, z, z, z.astype(int), z.astype(bool), z, scores)
 
 
@@ -115,12 +117,18 @@ def test_hover_gate_reads_the_hovered_stage_after_the_freeze() -> None:
     # gated (CTS with a near-step gate at 0.5): done frames pay 1; after the freeze (steps 3..6) the hover pays
     # 1, 0, 0 and its last step is excluded (the stage's condition held there: not hovering any more)
     curves = F.KindCurves({"expert": [_curve([0, 0, 0, 0, 1, 1])], "hover": [_curve([0, 0, 1, 0, 0, 1])]}, [], [])
-    assert F.hover_gates(reward, "marvl", task, curves, episodes) == {1: pytest.approx(1 / 3)}
+    gated = F.hover_gates(reward, "marvl", task, curves, episodes)
+    assert gated == {1: {"gate": pytest.approx(1 / 3), "hovering": pytest.approx(1 / 3), "done": 1.0}}
     # ungated: the score scaled by its range over the expert's frames ([0, 2] here), then the same ratio
     scaled = F.KindCurves({"expert": [_curve([0, 0, 0, 0, 2, 2])], "hover": [_curve([0, 0, 1, 1, 1, 2])]}, [], [])
-    assert F.hover_gates(reward, "marvl-no-cts", task, scaled, episodes) == {1: pytest.approx(0.5)}
+    assert F.hover_gates(reward, "marvl-no-cts", task, scaled, episodes)[1]["gate"] == pytest.approx(0.5)
+    # single-stage modes: one stage, ended by the final condition (the same condition here: the same gate)
+    single = F.KindCurves(
+        {"expert": [_curve([0, 0, 0, 0, 1, 1], False)], "hover": [_curve([0, 0, 1, 0, 0, 1], False)]}, [], []
+    )
+    assert F.hover_gates(reward, "tdp+cts", task, single, episodes)[1]["gate"] == pytest.approx(1 / 3)
     # the dense reference: dense = step index - 1 here; hovering steps 3..5 (dense 2, 3, 4), done steps 5, 6
-    assert F.dense_hover_gates(episodes) == {1: pytest.approx(3.0 / 4.5)}
+    assert F.dense_hover_gates(episodes)[1] == {"gate": pytest.approx(3.0 / 4.5), "hovering": 3.0, "done": 4.5}
 
 
 def test_kind_means_use_the_experts_horizon_and_rank_the_kinds() -> None:

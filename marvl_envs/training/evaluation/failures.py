@@ -27,11 +27,12 @@ Metrics, per task x camera x mode (``r`` = the mode's r_vlm; means over seeds un
 - **voc**: the harness's Spearman of r with time progress on the expert (``oracle.spearman_time``).
 - **spearman_dense_pooled**: Spearman of r with the backend's dense reward over every step of every
   expert, noisy, hover, stop-short and random episode of every seed, pooled.
-- **hover_gate** (per hovered stage j = k + 1, and its max over stages): mean stage-j reward on hover_k's frames
-  after the freeze while stage j's condition has not yet held / mean stage-j reward on the expert's frames
-  where stage j's condition holds (pooled over seeds). The stage-j reward of a frame is what the mode would pay
-  in stage j: CTS(score against stage j, theta_j) for gated modes, the score min-max scaled by its range over
-  the expert's frames for ungated ones; single-stage modes have one stage, whose condition is the final one.
+- **hover_gate** (per hovered stage j = k + 1 with both means, and its max over stages): mean stage-j
+  reward on hover_k's frames after the freeze while stage j's condition has not yet held / mean stage-j reward
+  on the expert's frames where stage j's condition holds (pooled over seeds). The stage-j reward of a frame is
+  what the mode would pay in stage j: CTS(score against stage j, theta_j) for gated modes, the score min-max
+  scaled by its range over the expert's frames for ungated ones; single-stage modes have one stage, whose
+  condition is the final one.
 - **saturation_ratio**: the first step where r has covered 95% of the way from its episode minimum to its
   maximum / the step of first success, on expert episodes (< 1: the reward saturates before success).
 - **kendall_tau**: Kendall tau-b of each episode's mean r over its first min(N, N_e) steps against the ranks
@@ -45,7 +46,8 @@ Metrics, per task x camera x mode (``r`` = the mode's r_vlm; means over seeds un
 Per task x camera (the stage tracker and the goal images do not depend on the mode):
 
 - **stage advance precision / recall** of the tracker (goal similarity above ``stage_threshold`` for
-  ``patience`` steps) against the registry conditions, on every real rollout: see
+  ``patience`` steps) against the registry conditions, on every real rollout, and the median **lag** of its
+  advances from the step the condition first held: see
   :func:`marvl_envs.training.evaluation.metrics.stage_advance_counts`.
 - **auprc** of cos(frame, goal image of stage k) as a detector of "stage k's condition holds at this step",
   per stage, pooled over every step of every real rollout (the last stage's: success detection), with the
@@ -82,7 +84,7 @@ MODE_METRICS = (
     "voc", "spearman_dense_pooled", "hover_gate", "saturation_ratio", "kendall_tau", "reversed_voc",
     "static_voc", "static_mean_reward", "static_mean_scaled", "random_fp",
 )  # fmt: skip
-STAGE_METRICS = ("advance_precision", "advance_recall", "auprc", "success_auprc")
+STAGE_METRICS = ("advance_precision", "advance_recall", "advance_median_lag", "auprc", "success_auprc")
 
 
 @dataclass(frozen=True)
@@ -315,10 +317,22 @@ def _held(holds: np.ndarray, condition_stage: int) -> np.ndarray:
     return np.maximum.accumulate(holds[:, condition_stage]) if len(holds) else np.zeros(0, dtype=bool)
 
 
+def _gate(hovering: list[np.ndarray], done: list[np.ndarray]) -> dict[str, float]:
+    """The hover gate of pooled frames, with its two means (a gate near 0 from a reward dead everywhere shows)."""
+    h = np.concatenate(hovering) if hovering else np.zeros(0)
+    d = np.concatenate(done) if done else np.zeros(0)
+    return {"gate": M.hover_gate(h, d), "hovering": M.nanmean(h), "done": M.nanmean(d)}
+
+
+def _hovering_steps(ep: Episode, cond_stage: int) -> np.ndarray:
+    """The steps after the freeze (index >= freeze step) at which the stage's condition has not yet held."""
+    return (np.arange(ep.n_steps) >= ep.meta["freeze_step"]) & ~_held(ep.holds, cond_stage)
+
+
 def hover_gates(reward: CameraReward, mode: str, task: TaskSpec, curves: KindCurves,
-                episodes: dict[str, list[Episode]]) -> dict[int, float]:  # fmt: skip
-    """Hover gate per hovered task stage j = k + 1 (see the module doc)."""
-    out: dict[int, float] = {}
+                episodes: dict[str, list[Episode]]) -> dict[int, dict[str, float]]:  # fmt: skip
+    """Hover gate per hovered task stage j = k + 1 (see the module doc), with the hovering and done means."""
+    out: dict[int, dict[str, float]] = {}
     hovers = list(zip(curves.rollouts.get("hover", []), episodes.get("hover", []), strict=True))
     experts = list(zip(curves.rollouts["expert"], episodes["expert"], strict=True))
     for j in sorted({ep.meta["stage"] + 1 for _, ep in hovers}):
@@ -326,34 +340,28 @@ def hover_gates(reward: CameraReward, mode: str, task: TaskSpec, curves: KindCur
         all_expert = np.concatenate([cv.stage_scores[:, mode_stage] for cv, _ in experts])  # type: ignore[index]
         scale = (float(all_expert.min()), float(all_expert.max()))
         done = [stage_values(reward, mode, cv, mode_stage, scale)[ep.holds[:, cond_stage]] for cv, ep in experts]
-        hovering = []
-        for cv, ep in hovers:
-            if ep.meta["stage"] + 1 != j:
-                continue
-            after = np.arange(ep.n_steps) >= ep.meta["freeze_step"]  # steps freeze+1.. (index freeze..)
-            keep = after & ~_held(ep.holds, cond_stage)
-            hovering.append(stage_values(reward, mode, cv, mode_stage, scale)[keep])
-        out[j] = M.hover_gate(np.concatenate(hovering), np.concatenate(done))
-    return out
-
-
-def dense_hover_gates(episodes: dict[str, list[Episode]]) -> dict[int, float]:
-    """The dense reward's own hover gate (reference): dense while hovering / dense once the stage is done."""
-    out: dict[int, float] = {}
-    for j in sorted({ep.meta["stage"] + 1 for ep in episodes.get("hover", [])}):
-        done = [ep.dense[ep.holds[:, j]] for ep in episodes["expert"]]
         hovering = [
-            ep.dense[(np.arange(ep.n_steps) >= ep.meta["freeze_step"]) & ~_held(ep.holds, j)]
-            for ep in episodes["hover"]
+            stage_values(reward, mode, cv, mode_stage, scale)[_hovering_steps(ep, cond_stage)]
+            for cv, ep in hovers
             if ep.meta["stage"] + 1 == j
         ]
-        out[j] = M.hover_gate(np.concatenate(hovering), np.concatenate(done))
+        out[j] = _gate(hovering, done)
     return out
 
 
-def _max_or_nan(values: dict[int, float]) -> float:
+def dense_hover_gates(episodes: dict[str, list[Episode]]) -> dict[int, dict[str, float]]:
+    """The dense reward's own hover gate (reference): dense while hovering / dense once the stage is done."""
+    out: dict[int, dict[str, float]] = {}
+    for j in sorted({ep.meta["stage"] + 1 for ep in episodes.get("hover", [])}):
+        done = [ep.dense[ep.holds[:, j]] for ep in episodes["expert"]]
+        hovering = [ep.dense[_hovering_steps(ep, j)] for ep in episodes["hover"] if ep.meta["stage"] + 1 == j]
+        out[j] = _gate(hovering, done)
+    return out
+
+
+def _max_or_nan(gates: dict[int, dict[str, float]]) -> float:
     """The worst (largest) gate; NaN when any stage's gate is undefined or there is none."""
-    v = list(values.values())
+    v = [g["gate"] for g in gates.values()]
     return max(v) if v and all(math.isfinite(x) for x in v) else math.nan
 
 
@@ -390,7 +398,7 @@ def mode_metrics(reward: CameraReward, mode: str, task: TaskSpec, curves: KindCu
     rewards = {kind: [cv.r_vlm for cv in cvs] for kind, cvs in curves.rollouts.items()}
     out = curve_metrics(rewards, episodes, [cv.r_vlm for cv in curves.reversed], [cv.r_vlm for cv in curves.static])
     gates = hover_gates(reward, mode, task, curves, episodes)
-    out["hover_gate_per_stage"] = {str(j): g for j, g in gates.items()}
+    out["hover_gate_per_stage"] = {str(j): g for j, g in gates.items()}  # gate, hovering and done means
     out["hover_gate"] = _max_or_nan(gates)
     out["voc"] = camera_result["oracle"][mode]["spearman_time"]
     out["random_fp"] = camera_result["random"][mode]["false_positive_rate"]
@@ -449,6 +457,7 @@ def stage_detection(goals: np.ndarray, episodes: dict[str, list[Episode]], camer
     return {
         "advance_precision": pooled["precision"],
         "advance_recall": pooled["recall"],
+        "advance_median_lag": pooled["median_lag"],
         "advances": pooled["advances"],
         "reached": pooled["reached"],
         "auprc": float(np.mean(finite)) if finite else math.nan,
@@ -522,7 +531,8 @@ def definitions() -> dict[str, str]:
         "hover, stop-short and random episode of every seed, pooled",
         "hover_gate": "per hovered stage j = k + 1: mean stage-j reward on hover_k frames after the freeze while "
         "stage j's condition has not held / mean stage-j reward on expert frames where stage j's condition holds "
-        "(pooled over seeds); stage-j reward = CTS(score vs stage j, theta_j) (gated) or the score min-max scaled "
+        "(pooled over seeds; hover_gate_per_stage gives both means); stage-j reward = CTS(score vs stage j, "
+        "theta_j) (gated) or the score min-max scaled "
         "over expert frames (ungated); single-stage modes: stage 0, ended by the final condition; the task value "
         "is the max over hovered stages (null if any is undefined); dense: the dense reward itself",
         "saturation_ratio": "first step where r_vlm covers 95% of its episode min->max range / first success "
@@ -540,6 +550,8 @@ def definitions() -> dict[str, str]:
         "before) / all advances out of stage k, pooled over non-final stages and episodes",
         "advance_recall": "episodes with a correct advance out of stage k / episodes where stage k's condition "
         "held at some step, pooled over non-final stages",
+        "advance_median_lag": "median over advances out of stage k (in episodes where k's condition held) of the "
+        "advance's step minus the step k's condition first held; negative: the tracker moved on early",
         "auprc": "average precision of cos(frame, goal image of stage k) for 'stage k's condition holds at this "
         "step' over every step of every real rollout; mean over stages; success_auprc: the last stage's; "
         "per_stage.positive_rate: the AUPRC of an uninformative score",

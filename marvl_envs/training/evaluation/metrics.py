@@ -25,13 +25,15 @@ Failure-aware metrics (how they are applied to rollouts: :mod:`marvl_envs.traini
   (recall_i - recall_{i-1}) * precision_i (scikit-learn's ``average_precision_score``).
 - **stage-advance precision / recall**: of the stage tracker's advances out of stage k, the fraction made at a
   step where stage k's condition had held (at that step or before); of the episodes where stage k's condition
-  held at some step, the fraction with such a correct advance out of stage k.
+  held at some step, the fraction with such a correct advance out of stage k; the **lag** of an advance: its
+  step minus the step stage k's condition first held (negative: early).
 """
 
 from __future__ import annotations
 
 import math
 import warnings
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -225,9 +227,10 @@ def average_precision(scores: ArrayLike, labels: ArrayLike) -> float:
     return float(np.sum(np.diff(np.r_[0.0, recall]) * precision))
 
 
-def stage_advance_counts(stage: ArrayLike, advanced: ArrayLike, holds: ArrayLike) -> list[dict[str, int]]:
+def stage_advance_counts(stage: ArrayLike, advanced: ArrayLike, holds: ArrayLike) -> list[dict[str, Any]]:
     """Per non-final stage k of one episode: the tracker's advances out of k, how many were correct, whether
-    k's condition was ever reached, and whether a correct advance out of k happened (see the module doc).
+    k's condition was ever reached, whether a correct advance out of k happened (see the module doc), and
+    ``lags``: each advance's step minus the step k's condition first held (negative: early; only if it held).
 
     ``stage[t-1]``: the tracker's stage while scoring step t; ``advanced[t-1]``: it moved on after step t;
     ``holds[t-1, k]``: stage k's condition holds at step t.
@@ -238,26 +241,31 @@ def stage_advance_counts(stage: ArrayLike, advanced: ArrayLike, holds: ArrayLike
     if h.ndim != 2 or h.shape[0] != len(st) or len(adv) != len(st):
         raise ValueError(f"stage {st.shape}, advanced {adv.shape} and holds {h.shape} disagree")
     held_by = np.maximum.accumulate(h, axis=0) if len(st) else h
-    out = []
+    out: list[dict[str, Any]] = []
     for k in range(h.shape[1] - 1):
         events = adv & (st == k)
         correct = events & held_by[:, k]
         reached = bool(held_by[-1, k]) if len(st) else False
+        first = int(np.argmax(held_by[:, k])) if reached else None
         out.append(
             {"advances": int(events.sum()), "correct": int(correct.sum()), "reached": int(reached),
-             "recalled": int(reached and bool(correct.any()))}
+             "recalled": int(reached and bool(correct.any())),
+             "lags": [int(t) - first for t in np.flatnonzero(events)] if first is not None else []}
         )  # fmt: skip
     return out
 
 
-def precision_recall(counts: list[list[dict[str, int]]]) -> dict[str, float]:
-    """Pool :func:`stage_advance_counts` over episodes (and stages): precision and recall of the advances."""
+def precision_recall(counts: list[list[dict[str, Any]]]) -> dict[str, float]:
+    """Pool :func:`stage_advance_counts` over episodes (and stages): precision and recall of the advances,
+    and the median lag of the advances from the step the condition first held (NaN: none to measure)."""
     flat = [c for episode in counts for c in episode]
     advances, correct = sum(c["advances"] for c in flat), sum(c["correct"] for c in flat)
     reached, recalled = sum(c["reached"] for c in flat), sum(c["recalled"] for c in flat)
+    lags = [lag for c in flat for lag in c["lags"]]
     return {
         "precision": correct / advances if advances else math.nan,
         "recall": recalled / reached if reached else math.nan,
         "advances": advances,
         "reached": reached,
+        "median_lag": float(np.median(lags)) if lags else math.nan,
     }

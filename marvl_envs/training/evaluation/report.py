@@ -165,13 +165,14 @@ def _camera_groups(cams: dict[str, Any]) -> dict[str, list[str]]:
 
 def _failure_task(cams: dict[str, Any], modes: Sequence[str], mode_keys: Sequence[str]) -> dict[str, Any]:
     """One task: every failure metric per mode and the stage detection, averaged over a group's cameras."""
+    from marvl_envs.training.evaluation.failures import STAGE_METRICS
+
     out: dict[str, Any] = {}
     for group, names in _camera_groups(cams).items():
         entry: dict[str, Any] = {
             m: {key: nanmean([_num(cams[c]["modes"][m].get(key)) for c in names]) for key in mode_keys} for m in modes
         }
-        stage_keys = ("advance_precision", "advance_recall", "auprc", "success_auprc")
-        entry["stages"] = {key: nanmean([_num(cams[c]["stages"][key]) for c in names]) for key in stage_keys}
+        entry["stages"] = {key: nanmean([_num(cams[c]["stages"][key]) for c in names]) for key in STAGE_METRICS}
         out[group] = entry
     return out
 
@@ -241,7 +242,7 @@ def failure_table(result: dict[str, Any], metric: str, group: str = "seen") -> s
         lines.append(f"| {task} | " + " | ".join(cells) + " |")
     for suite, groups in summary["suites"].items():
         if group in groups:
-            lines.append(f"| *mean, {suite}* | " + " | ".join(_fmt(groups[group][m][metric]) for m in modes) + " |")
+            lines.append(f"| *mean, {suite}* | " + " | ".join(_fmt3(groups[group][m][metric]) for m in modes) + " |")
     if metric in FAILURE_TARGETS and group == "seen":
         counts = summary["targets"][metric]["modes"]
         target = summary["targets"][metric]
@@ -250,17 +251,23 @@ def failure_table(result: dict[str, Any], metric: str, group: str = "seen") -> s
     return "\n".join(lines)
 
 
+def _fmt3(value: float | None) -> str:
+    """Three decimals: a value just under a target (0.896 for >= 0.9) must not print as the target."""
+    return "–" if value is None or not math.isfinite(value) else f"{value:+.3f}"
+
+
 def _mark(metric: str, value: float) -> str:
     """A cell, in bold where it meets the metric's target."""
-    text = _fmt(value)
+    text = _fmt3(value)
     return f"**{text}**" if metric in FAILURE_TARGETS and meets(metric, value) else text
 
 
 def stage_table(result: dict[str, Any], group: str = "seen") -> str:
-    """Markdown: per task, the stage tracker's advance precision/recall and the goal-similarity AUPRC."""
-    keys = ("advance_precision", "advance_recall", "auprc", "success_auprc")
+    """Markdown: per task, the stage tracker's advance precision/recall/lag and the goal-similarity AUPRC."""
+    from marvl_envs.training.evaluation.failures import STAGE_METRICS as keys
+
     lines = ["| task | " + " | ".join(keys) + " |", "|" + "---|" * (len(keys) + 1)]
     for task, groups in result["failure_summary"]["tasks"].items():
         if group in groups:
-            lines.append(f"| {task} | " + " | ".join(_fmt(groups[group]["stages"][k]) for k in keys) + " |")
+            lines.append(f"| {task} | " + " | ".join(_fmt3(groups[group]["stages"][k]) for k in keys) + " |")
     return "\n".join(lines)
