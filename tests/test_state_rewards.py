@@ -195,3 +195,30 @@ def test_marvl_state_thresholds_come_from_marvl_calibrate_for_their_layout(monke
         assert other.reset(seed=0)[1]["theta_source"] == "online"
     finally:
         other.close()
+
+
+@pytest.mark.parametrize("task", ["bin-picking", "door-lock", "drawer-open"])
+def test_reading_the_reset_distance_changes_no_rollout(task, monkeypatch):
+    """The reset's obj_to_target comes from Meta-World's evaluate_state, which bin-picking caches a scalar from and
+    door-lock reads a live view of the simulator in: the rollout must stay what it was without the call."""
+    from marvl_envs.sim.metaworld import MetaWorldAdapter
+
+    actions = np.random.default_rng(1).uniform(-1, 1, (8, 4)).astype(np.float32)
+
+    def rollout() -> np.ndarray:
+        env = gym.make(f"MARVL-{task}-v0", reward="sparse")
+        try:
+            env.reset(seed=1)
+            for a in actions:  # another layout's episode first: nothing of it may leak
+                env.step(a)
+            out = [env.reset(seed=5)[0]]
+            for a in actions:
+                obs, _, _, _, info = env.step(a)
+                out += [obs, [info["dense_reward"]]]
+            return np.concatenate([np.ravel(x) for x in out])
+        finally:
+            env.close()
+
+    with_distance = rollout()
+    monkeypatch.setattr(MetaWorldAdapter, "_reset_info", lambda self: {"success": 0.0, "obj_to_target": 0.0})
+    assert np.array_equal(with_distance, rollout())

@@ -134,12 +134,17 @@ class MetaWorldAdapter(SimAdapter):
     def _reset_info(self) -> dict[str, Any]:
         """The info signals of the reset state: the flags 0 (nothing is done yet) and the distances (obj_to_target)
         as Meta-World's own evaluation computes them, so per-stage progress starts from the real distance, not 0.
-        ``evaluate_state`` only reads the state here, but any attribute it might set is put back."""
-        saved = episode_attributes(self.env)
+        ``evaluate_state`` reads the state, but some tasks cache a scalar on their first call (bin-picking's
+        ``_target_to_obj_init``, from the first step's observation): the scalar attributes are put back, so every
+        task's rollout stays bit-identical (tests/test_state_rewards.py). Arrays are left alone: some are live views
+        into the simulator's data (``init_left_pad`` is ``get_body_com``'s view), which a copy put back would freeze."""
+        scalars = {
+            k: v for k, v in vars(self.env).items() if v is None or isinstance(v, (bool, int, float, np.generic))
+        }
         try:
             _, info = self.env.evaluate_state(self._obs, np.zeros(self.action_space.shape, np.float64))
         finally:
-            for name, value in saved.items():
+            for name, value in scalars.items():
                 setattr(self.env, name, value)
         return {"success": 0.0, "near_object": 0.0, "grasp_success": 0.0, "unscaled_reward": 0.0,
                 "obj_to_target": float(info.get("obj_to_target", 0.0))}  # fmt: skip
