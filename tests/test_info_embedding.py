@@ -60,4 +60,4 @@ def test_without_the_option_there_is_no_embedding_and_modes_without_frames_refus
     with pytest.raises(MarvlError, match="expected True or False"):
         gym.make(DRAWER, backbone=TINY, info_embedding="yes")
     with pytest.raises(MarvlError, match="encodes nothing"):
-        gym.make(DRAWER, reward="sparse").unwrapped.stage_embeddings
+        _ = gym.make(DRAWER, reward="sparse").unwrapped.stage_embeddings
