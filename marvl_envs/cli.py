@@ -359,7 +359,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--failures", nargs="+", default=["none"], metavar="KIND",
         help="failure rollouts to add and score (hover gate, saturation, Kendall order, reversed/static VOC, "
-        "stage AUPRC): 'all' (about 2.3x the run time), 'none' (default), or any of: noisy hover stop-short "
+        "stage AUPRC): 'all' (about 3x the run time), 'none' (default), or any of: noisy hover stop-short "
         "reversed static",
     )  # fmt: skip
     p.add_argument("--noise-sigmas", nargs="+", type=float, help="noisy expert's noise std (default: 0.3 0.5 1.0)")
