@@ -23,7 +23,9 @@ from marvl_envs.rllib import MarvlMetricsCallback
 pytestmark = pytest.mark.rllib
 
 EPISODE_STEPS = 10
-CALIBRATION_STEPS = 20  # per runner: its 2 sub-envs' first episodes calibrate, the second ones are gated
+# per layout: each sub-env draws its own fixed layout (reach's hidden goal), and a threshold is used only on the
+# layout it was measured on, so each sub-env's first episode (10 steps) calibrates and its second is gated
+CALIBRATION_STEPS = 10
 
 
 def describe_runner(runner: Any) -> dict[str, Any]:
