@@ -79,6 +79,12 @@ class Registry:
                 cameras.setdefault(suite, {})[name] = cam
         if self.reward and other.reward:
             raise RegistryError(f"{where}: [reward] defaults are already declared by another registry file")
+        if self.reward_by_backbone and other.reward_by_backbone:  # one of them would be dropped without a word
+            raise RegistryError(
+                f"{where}: [reward.by_backbone.*] defaults are already declared by another registry file (the "
+                "package's registry/reward.toml); put per-backbone settings of your tasks under "
+                "[tasks.<task>.reward.by_backbone.<spec>]"
+            )
         return Registry(
             suites=MappingProxyType({**self.suites, **other.suites}),
             cameras=MappingProxyType({s: MappingProxyType(c) for s, c in cameras.items()}),

@@ -207,3 +207,15 @@ def test_numpy_and_integral_numbers_still_pass() -> None:
     params = resolve_params({"patience": np.int64(3), "calibration_steps": 50.0, "alpha": np.float32(0.5), "rho": 1})
     assert (params.patience, params.calibration_steps, params.alpha, params.rho) == (3, 50, 0.5, 1.0)
     assert type(params.patience) is int and type(params.rho) is float
+
+
+def test_a_user_files_top_level_by_backbone_defaults_are_refused_not_dropped(tmp_path):
+    """The package's reward.toml declares [reward.by_backbone.mini]; a user file's top-level by_backbone table used
+    to be silently ignored (its settings never applied)."""
+    import marvl_envs
+    from marvl_envs.registry import RegistryError
+
+    path = tmp_path / "by_backbone.toml"
+    path.write_text("schema = 1\n[reward.by_backbone.mini]\nstage_threshold = 0.9\n")
+    with pytest.raises(RegistryError, match=r"tasks\.<task>\.reward\.by_backbone"):
+        marvl_envs.register_file(path)
