@@ -1,6 +1,6 @@
 """The RL comparison grid: tasks x reward modes x seeds, two runs at a time, resumable across sessions.
 
-    python examples/rl_comparison.py                                   # the default grid (README "RL evidence")
+    python examples/rl_comparison.py                                   # the default grid (docs/site/rl-results.md)
     python examples/rl_comparison.py --tasks reach --modes sparse marvl --seeds 0 --steps 20000
     python examples/plot_rl.py --readme README.md                      # figure + tables from docs/rl/results.csv
 
@@ -102,7 +102,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument(
         "--render-quality", default="decimated", choices=RENDER_QUALITIES,
         help="render_quality of the Meta-World runs that score frames (default decimated: ~1.4x faster marvl "
-        "runs, reward fidelity alike; README 'Render quality'); Panda renders with PyBullet's Tiny",
+        "runs, reward fidelity alike; docs/site/reward-quality.md); Panda renders with PyBullet's Tiny",
     )  # fmt: skip
     p.add_argument("--parallel", type=int, default=2, help="runs at a time (one core each)")
     p.add_argument("--out", type=Path, default=DEFAULT_RUNS, help=f"run folders (default {DEFAULT_RUNS})")

@@ -6,7 +6,7 @@ or the paper's FuRL-codebase baselines Relay and FuRL with that code's settings 
     tensorboard --logdir runs/
 
 - ``--lib sb3`` is the reference implementation (PyTorch); ``--lib sbx`` runs the same algorithms and the
-  same SB3 VecEnv in JAX, with a ~2.5x cheaper update on this CPU (README "Training speed").
+  same SB3 VecEnv in JAX, with a ~2.5x cheaper update on this CPU (docs/site/performance.md, "Training loop").
 - Every ``--eval-every`` steps: ``--eval-episodes`` episodes on a separate env (reward ``sparse``, so it
   renders nothing; fixed seeds from 10000; the deterministic policy). Success rate = fraction of episodes
   with any successful step; rows go to ``<run>/evals.csv``.

@@ -97,7 +97,7 @@ def register_builtin() -> None:
 def register_file(path: str | Path) -> list[str]:
     """Register the tasks and cameras declared in a user's registry file; returns the new ids.
 
-    The file uses the schema of the built-in files (see README, "Registry files"). It may add
+    The file uses the schema of the built-in files (docs/site/registry.md). It may add
     tasks to a built-in suite, cameras to a built-in suite (every task of that suite gets the new
     camera variant), or whole new suites. All or nothing: on any error nothing is registered.
     """

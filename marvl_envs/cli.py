@@ -388,7 +388,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--backends", nargs="+", default=["metaworld", "panda"],
         help="backends whose tasks to train on (default: metaworld panda, the 56 tasks of the shipped weights' first "
-        "step; 'all' adds Fetch and Franka Kitchen, the second step's 68, see README 'The offline mini backbone')",
+        "step; 'all' adds Fetch and Franka Kitchen, the second step's 68; see docs/site/backbones.md)",
     )  # fmt: skip
     p.add_argument("--init", help="weights folder to continue training from ('mini': the shipped weights)")
     p.add_argument("--steps", type=int, help="optimiser steps (default 4000; fewer when continuing with --init)")

@@ -109,10 +109,10 @@ def resolve_image_size(
 ) -> tuple[int, int]:
     """The frame size to render: the user's, else twice the encoder's input size up to the suite's, else the suite's.
 
-    Measured with ``marvl eval-reward`` (README "Frame size"): frames rendered at ``mini``'s 64 px input lose
-    reward fidelity (thin parts alias away; marvl mean Spearman 0.83), frames rendered at 2x and downsampled
-    keep it (0.93, as 224 px does), and cost little more than 64 px on MuJoCo's geometry-bound renderer. CLIP
-    ViT-B-32 (224 px input) renders at the suite's 224, as the paper does.
+    Measured with ``marvl eval-reward`` (docs/site/reward-quality.md, "Frame size"): frames rendered at
+    ``mini``'s 64 px input lose reward fidelity (thin parts alias away; marvl mean Spearman 0.83), frames
+    rendered at 2x and downsampled keep it (0.93, as 224 px does), and cost little more than 64 px on MuJoCo's
+    geometry-bound renderer. CLIP ViT-B-32 (224 px input) renders at the suite's 224, as the paper does.
     """
     if requested is not None:
         return requested
@@ -141,7 +141,7 @@ class MarvlEnv(gym.Env):
         render_quality: ``full`` | ``no-msaa`` | ``fast`` | ``decimated`` (MuJoCo only; default from the registry).
         image_size: ``(height, width)`` or one int for a square frame, each 16..MAX_IMAGE_SIDE; ``"auto"``
             (default): VLM modes render at twice the encoder's input size, at most the suite's (``mini``: 128,
-            CLIP ViT-B-32: 224), other modes at the suite's size (224); see README "Frame size".
+            CLIP ViT-B-32: 224), other modes at the suite's size (224); see docs/site/reward-quality.md, "Frame size".
         observation: ``"flat"`` (default) or ``"dict"`` (Panda-Gym's own Dict form).
         goal_observation: Meta-World: ``"hidden"`` (default; the goal position entries obs[-3:] are
             zero, the paper's hidden-goal protocol) or ``"visible"``. Panda keeps its desired goal.
@@ -152,7 +152,7 @@ class MarvlEnv(gym.Env):
         layout_seed: the seed of a fixed layout (implies ``layout="fixed"``): a training env and its
             evaluation env given the same ``layout_seed`` see the same task whatever their reset seeds.
         pybullet_renderer: Panda: ``"tiny"`` (default, from the registry), ``"tiny-noshadow"`` (Tiny without
-            its shadow pass, ~1.9x cheaper frames) or ``"egl"`` (README "Render quality").
+            its shadow pass, ~1.9x cheaper frames) or ``"egl"`` (docs/site/performance.md, "Rendering").
         terminate_on_success: end the episode at the first successful step (default False: the
             backend's episode length, as Meta-World's benchmark protocol does).
         invalid_action: non-finite actions always raise; out-of-range actions are clipped to the
@@ -165,7 +165,7 @@ class MarvlEnv(gym.Env):
             ``"auto"``: the file ``marvl calibrate`` wrote to its default place, if any; else online.
         device, precision: encoder placement and autocast (``fp32`` | ``bf16`` | ``fp16``).
         runtime: what runs an openclip image tower: ``torch`` (default, or env ``MARVL_RUNTIME``) or
-            ``openvino`` (CPU, fp32; README "Benchmarks").
+            ``openvino`` (CPU, fp32; docs/site/performance.md, "Encoders").
         task_reward: the sparse task reward's convention: ``"success"`` (1 on success, else 0; the paper's
             text) or ``"success-1"`` (-1 on every step, 0 on success; the paper's code, FuRL's). Every shaped
             mode adds ``rho *`` its shaping to it; ``dense`` is the backend's own reward.

@@ -3,7 +3,7 @@
 Each of those libraries sizes its pool to every core by default. In an RL loop they run one after
 another (render, encode, update) or, with several runs side by side, at once, and their spinning
 workers then fight over the same cores: on this project's 2-core machine sbx's 2.5x faster update
-bought nothing inside the real loop until every pool was capped (README "Training speed").
+bought nothing inside the real loop until every pool was capped (docs/site/performance.md, "Training loop").
 
 Call :func:`limit_threads` before jax / torch / a simulator is first imported: XLA and llvmpipe read
 their settings once, when they start. torch, if already imported, is capped on the spot.

@@ -18,7 +18,7 @@ import numpy as np
 from marvl_envs.errors import MarvlError
 
 PRECISIONS = ("fp32", "bf16", "fp16")
-RUNTIMES = ("torch", "openvino")  # what runs an openclip image tower (README "Benchmarks")
+RUNTIMES = ("torch", "openvino")  # what runs an openclip image tower (docs/site/performance.md, "Encoders")
 ENV_RUNTIME = "MARVL_RUNTIME"  # the runtime when none is passed
 
 

@@ -224,7 +224,7 @@ def get_encoder(
     ``device``: default "cuda" if available else "cpu". ``precision``: "fp32" (default, or env
     ``MARVL_PRECISION``), "bf16", or "fp16" (CUDA only); half precisions run under torch.autocast.
     ``runtime``: what runs an ``openclip`` image tower: "torch" (default, or env ``MARVL_RUNTIME``) or
-    "openvino" (CPU, fp32; README "Benchmarks"). Each (spec, device, precision, runtime) is built once.
+    "openvino" (CPU, fp32; docs/site/performance.md, "Encoders"). Each (spec, device, precision, runtime) is built once.
 
     Example:
         >>> enc = get_encoder("tiny-random", device="cpu")

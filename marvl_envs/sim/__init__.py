@@ -189,7 +189,7 @@ PANDA_SIGNALS: dict[str, frozenset[str]] = {t: frozenset(_PANDA_BASE) for t in P
 PANDA_SIGNALS["stack"] = frozenset((*_PANDA_BASE, "tcp_to_obj2", "obj1_to_target", "obj2_to_target", "obj2_lift"))
 PANDA_SIGNALS["flip"] = frozenset((*_PANDA_BASE, "obj_tilt"))
 
-PYBULLET_RENDERERS = ("tiny", "tiny-noshadow", "egl")  # README "Render quality"
+PYBULLET_RENDERERS = ("tiny", "tiny-noshadow", "egl")  # docs/site/performance.md, "Rendering"
 
 # Gymnasium-Robotics Fetch (MuJoCo): the same privileged quantities as Panda-Gym's arm tasks
 FETCH_TASKS = ("reach", "push", "slide", "pick-and-place")

@@ -1,7 +1,8 @@
 """The interface every simulator adapter implements.
 
-Only the adapters (``marvl_envs.sim.metaworld``, ``marvl_envs.sim.panda``) import a simulator,
-and they do so when an env is made, never when ``marvl_envs`` is imported.
+Only the adapter modules (``marvl_envs.sim.metaworld``, ``.panda``, ``.fetch``, ``.kitchen`` and the MuJoCo
+frame helper ``.mujoco_frames`` they share) import a simulator, and they do so when an env is made, never when
+``marvl_envs`` is imported.
 """
 
 from __future__ import annotations

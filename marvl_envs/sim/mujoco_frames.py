@@ -2,7 +2,7 @@
 
 Each adapter owns a :class:`MujocoFrames` (its own ``mujoco.Renderer``: two envs rendering through
 Gymnasium's shared MujocoRenderer corrupt each other's frames). ``render_quality`` switches MSAA, shadows
-and reflections, which dominate Mesa's software render (README "Render quality"). Cameras are the
+and reflections, which dominate Mesa's software render (docs/site/performance.md, "Rendering"). Cameras are the
 registry's ``named`` model cameras or free ``pose`` cameras (position, look-at, fovy), turned upright by
 their declared ``rotate``.
 """
@@ -29,7 +29,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # headless; must be set before mujoco
 
 import mujoco
 
-# render quality -> (MSAA samples off, shadows off, reflections off); see README "Render quality"
+# render quality -> (MSAA samples off, shadows off, reflections off); see docs/site/performance.md, "Rendering"
 RENDER_SETTINGS = {
     "full": (False, False, False),
     "no-msaa": (True, False, False),

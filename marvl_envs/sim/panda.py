@@ -4,7 +4,7 @@ Observations are a flat float32 Box ``[observation, desired_goal]`` by default (
 agents take; a VLM reward cannot be relabelled by HER anyway), or the backend's own Dict form
 with ``observation="dict"``.
 
-Renderers (``renderer``; README "Render quality" has the measurements):
+Renderers (``renderer``; docs/site/performance.md "Rendering" has the measurements):
 
 - ``tiny`` (default): PyBullet's CPU rasteriser, as panda-gym calls it (with its shadow pass). The shipped
   goal images and the ``mini`` backbone's training frames are Tiny pictures.

@@ -7,7 +7,7 @@ same XML, and frames are drawn from it with the simulation's ``MjData`` (the two
 bodies, joints and geoms, so the data's poses place every geom). Visual fields a backend may change at
 run time (colours, sizes, materials) are copied from the simulation model before each frame.
 
-Measured (``python bench/bench_mesh_decimation.py``): see README "Render quality".
+Measured (``python bench/bench_mesh_decimation.py``): see docs/site/performance.md, "Rendering".
 """
 
 from __future__ import annotations
