@@ -27,9 +27,10 @@ def rollout(env_id: str, seed: int, **make_kwargs: Any) -> dict[str, Any]:
     base: Any = env.unwrapped
     model = base.reward_model
     if model is not None and model.mode.gated and not model.calibrator.ready:
-        # CTS needs its threshold before it lets any reward through: calibrate on random actions
+        # CTS needs its threshold before it lets any reward through: calibrate on random actions, on the layout
+        # the rollout shows (a threshold is used only on the layout it was measured on; a fixed layout is its seed's)
         env.action_space.seed(seed)
-        env.reset(seed=seed + 1)
+        env.reset(seed=seed)
         for _ in tqdm(range(model.params.calibration_steps), desc=f"calibrating ({make_kwargs.get('reward')})"):
             if any(env.step(env.action_space.sample())[2:4]):
                 env.reset()

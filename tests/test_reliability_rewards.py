@@ -236,3 +236,18 @@ def test_a_file_that_is_not_a_calibration_file_is_not_called_corrupt(tmp_path, c
     assert "delete" not in str(exc.value)
     with pytest.raises(CalibrationCorrupt, match="it is a directory"):
         read_calibration(tmp_path)
+
+
+@pytest.mark.usefixtures("torch_first")
+def test_the_demo_calibrates_on_the_layout_it_shows():
+    """`marvl demo` calibrates CTS on random actions first; on another layout than its rollout's, the rollout
+    would now (rightly) calibrate anew and show a gated reward of 0 throughout."""
+    from marvl_envs.demo import rollout
+
+    run = rollout(DRAWER, 0, reward="marvl", backbone=TINY, calibration_steps=20)
+    try:
+        records = run["records"]
+        assert not any(r["calibrating"] for r in records) and all(r["theta"] is not None for r in records)
+        assert {r["theta_source"] for r in records} == {"online"}
+    finally:
+        run["env"].close()
