@@ -17,6 +17,8 @@ import pytest
 
 import marvl_envs  # imported first: it sets MUJOCO_GL before any test module imports mujoco
 from marvl_envs import catalog
+from marvl_envs.errors import RegistryError
+from marvl_envs.registry import load_file
 
 REPO = Path(__file__).resolve().parents[1]
 _names = itertools.count()
@@ -167,3 +169,25 @@ def _registry_per_module():
         catalog._env_ids.clear()
         catalog._env_ids.update(ids)
         catalog._registry = registry
+
+
+def assert_rejected(path: Path, *fragments: str, parse_level: bool = True) -> str:
+    """register_file fails naming the file and every fragment, and leaves every registry as it was.
+
+    ``parse_level``: the error is one of a single file's (not a cross-file check), so load_file raises it too.
+    """
+    ids, gym_ids, reg = marvl_envs.ENV_IDS, marvl_gym_ids(), catalog.registry()
+    with pytest.raises(RegistryError) as exc:
+        marvl_envs.register_file(path)
+    message = str(exc.value)
+    assert str(path) in message, message
+    for fragment in fragments:
+        assert fragment in message, f"{fragment!r} not in {message!r}"
+    assert ids == marvl_envs.ENV_IDS
+    assert marvl_gym_ids() == gym_ids
+    assert catalog.registry() is reg
+    if parse_level:
+        with pytest.raises(RegistryError) as exc2:
+            load_file(path)
+        assert str(exc2.value) == message
+    return message

@@ -12,7 +12,7 @@ import json
 import gymnasium as gym
 import numpy as np
 import pytest
-from conftest import marvl_gym_ids, run_fresh_python, unique_name
+from conftest import assert_rejected, run_fresh_python, unique_name
 
 import marvl_envs
 from marvl_envs import catalog
@@ -36,28 +36,6 @@ def task_toml(name: str, *, extra: str = "", stages: str | None = None, **overri
             f'[[tasks.{name}.stages]]\ntext = "pull the drawer all the way out"\nuntil = "success > 0.5"\n'
         )
     return f"schema = 1\n[tasks.{name}]\n{body}{extra}{stages}"
-
-
-def assert_rejected(path, *fragments: str, parse_level: bool = True) -> str:
-    """register_file fails naming the file and every fragment, and leaves every registry as it was.
-
-    ``parse_level``: the error is one of a single file's (not a cross-file check), so load_file raises it too.
-    """
-    ids, gym_ids, reg = marvl_envs.ENV_IDS, marvl_gym_ids(), catalog.registry()
-    with pytest.raises(RegistryError) as exc:
-        marvl_envs.register_file(path)
-    message = str(exc.value)
-    assert str(path) in message, message
-    for fragment in fragments:
-        assert fragment in message, f"{fragment!r} not in {message!r}"
-    assert ids == marvl_envs.ENV_IDS
-    assert marvl_gym_ids() == gym_ids
-    assert catalog.registry() is reg
-    if parse_level:
-        with pytest.raises(RegistryError) as exc2:
-            load_file(path)
-        assert str(exc2.value) == message
-    return message
 
 
 def listed_after(message: str, marker: str) -> list[str]:

@@ -13,7 +13,7 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 import pytest
-from conftest import unique_name
+from conftest import assert_rejected, unique_name
 from PIL import Image
 
 import marvl_envs
@@ -43,19 +43,6 @@ def task_toml(name: str, *, goals: tuple[str, str] | None = None, extra: str = "
 def write(path: Path, text: str) -> Path:
     path.write_text(text, encoding="utf-8")
     return path
-
-
-def assert_refused(path: Path, *fragments: str) -> str:
-    """register_file refuses the file naming it and every fragment, and registers nothing."""
-    ids = marvl_envs.ENV_IDS
-    with pytest.raises(RegistryError) as exc:
-        marvl_envs.register_file(path)
-    message = str(exc.value)
-    assert str(path) in message, message
-    for fragment in fragments:
-        assert fragment in message, f"{fragment!r} not in {message!r}"
-    assert ids == marvl_envs.ENV_IDS
-    return message
 
 
 # --- bug 5: user goal images of differing sizes ------------------------------------------------------------------
@@ -159,7 +146,7 @@ def test_a_utf8_bom_at_the_start_of_a_registry_file_is_accepted(tmp_path: Path) 
 def test_a_bad_by_backbone_spec_is_refused_at_register_time(tmp_path: Path, spec: str, fragment: str) -> None:
     name = unique_name("rr")
     path = write(tmp_path / "x.toml", task_toml(name, extra=f"[tasks.{name}.reward.by_backbone.{spec}]\nrho = 0.1\n"))
-    assert_refused(path, f"tasks.{name}.reward.by_backbone.", fragment)
+    assert_rejected(path, f"tasks.{name}.reward.by_backbone.", fragment)
     top = write(tmp_path / "top.toml", f"schema = 1\n[reward.by_backbone.{spec}]\nrho = 0.1\n")
     with pytest.raises(RegistryError, match=r"reward\.by_backbone\.") as exc:
         load_file(top)
@@ -179,7 +166,7 @@ def test_a_goal_file_that_is_no_image_is_refused_at_register_time(tmp_path: Path
     (tmp_path / "goal.png").write_bytes(content)
     name = unique_name("rr")
     path = write(tmp_path / "x.toml", task_toml(name, goals=("goal.png", str(SHIPPED / "stage-1.png"))))
-    assert_refused(path, f"tasks.{name}.stages[0].goal", str(tmp_path / "goal.png"), "not a readable image")
+    assert_rejected(path, f"tasks.{name}.stages[0].goal", str(tmp_path / "goal.png"), "not a readable image")
 
 
 # --- reward numbers passed to gym.make ---------------------------------------------------------------------------
