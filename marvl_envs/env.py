@@ -389,13 +389,15 @@ class MarvlEnv(gym.Env):
         if self.reward_model is not None:
             self._frame = self.sim.render()
             info.update(self.reward_model.reset(self._frame, episode_seed, layout=self._drawn_layout(episode_seed)))
-            self._potential = self.reward_model.start_value()
+            if self.shaping.gamma is not None:  # only potential-based shaping reads the first frame's value
+                self._potential = self.reward_model.start_value()
             if self.info_embedding:
                 info["embedding"] = self.reward_model.pipeline.start_of(0).astype(np.float32)
         elif self.state_reward is not None:
             signals = self.sim.signals()
             info.update(self.state_reward.reset(signals, self._drawn_layout(episode_seed)))
-            self._potential = self.state_reward.value(signals)
+            if self.shaping.gamma is not None:
+                self._potential = self.state_reward.value(signals)
         info.update(task_reward=self.task_reward, shaping=self.shaping.name)
         return obs, info
 
