@@ -199,7 +199,7 @@ def cmd_train_backbone(args: argparse.Namespace) -> int:
         cfg = replace(cfg, lr=args.lr)
     path = train_backbone(
         args.out, quick=args.quick, seed=args.seed, seconds_budget=args.seconds, tasks=tasks, train_config=cfg,
-        init=args.init,
+        init=args.init, input_size=args.input_size,
     )  # fmt: skip
     print(f"wrote {path}")
     return 0
@@ -391,6 +391,7 @@ def build_parser() -> argparse.ArgumentParser:
         "step; 'all' adds Fetch and Franka Kitchen, the second step's 68; see docs/site/backbones.md)",
     )  # fmt: skip
     p.add_argument("--init", help="weights folder to continue training from ('mini': the shipped weights)")
+    p.add_argument("--input-size", type=int, help="the image tower's input in px (default 96, the data's size)")
     p.add_argument("--steps", type=int, help="optimiser steps (default 4000; fewer when continuing with --init)")
     p.add_argument("--lr", type=float, help="peak learning rate (default 2e-3; lower when continuing with --init)")
     p.add_argument(

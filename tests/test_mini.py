@@ -153,6 +153,33 @@ def test_stage_progress_labels():
     assert stage_progress(35, [10], 2) is None  # inside a stage the oracle never finished
 
 
+def test_state_labels_come_from_the_simulator_not_the_experts_clock():
+    pytest.importorskip("metaworld")
+    from marvl_envs.training.mini.data import SOURCE_ORACLE, SOURCE_PAUSE, SOURCE_RANDOM, CollectConfig, collect_task
+
+    # seed 10 plain, 11 paused, 12 noisy; button-press-topdown: "move above the button", then "press it"
+    config = CollectConfig(tasks=("button-press-topdown",), seeds=(10, 11, 12), noisy_from=2, pause_every=2,
+                           random_episodes=1, random_steps=20, image_size=32)  # fmt: skip
+    result = collect_task("button-press-topdown", config)
+    a, stats = result["arrays"], result["stats"]
+    assert stats["paused_episodes"] == 1 and stats["dropped_frames"] == 0
+    assert a["frames"].shape[1:] == (32, 32, 3) and len(a["frames"]) == len(a["stage"]) == len(a["progress"])
+    assert set(np.unique(a["stage"])) <= {0, 1} and (a["progress"] >= 0).all() and (a["progress"] <= 1).all()
+    # a stage that is not the last never reads 1: the step its condition holds is the next stage's progress 0
+    assert not ((a["stage"] == 0) & (a["progress"] == 1.0)).any()
+    plain = (a["seed"] == 10) & (a["source"] == SOURCE_ORACLE)
+    assert a["stage"][plain][-1] == 1 and a["progress"][plain][-1] == 1.0  # the expert pressed the button
+    # while paused the clock runs but the state does not: the labels stay put (time labels would climb)
+    paused = a["source"] == SOURCE_PAUSE
+    assert paused.sum() >= 5 and np.ptp(a["progress"][paused]) < 0.25
+    assert not np.all(np.diff(a["step"][paused]) == 0)  # the frames are from different steps
+    # random-action frames carry their state's progress (the arm wanders toward the button or away)
+    random = a["source"] == SOURCE_RANDOM
+    assert random.any() and a["progress"][random].max() > 0.0
+    with pytest.raises(ValueError, match="state labels"):
+        CollectConfig(tasks=("reach",), labels="time")  # a pause means nothing on the expert's clock
+
+
 def test_progress_targets_interpolate_between_stage_texts():
     from marvl_envs.training.mini.train import progress_targets
 

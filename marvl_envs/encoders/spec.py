@@ -119,7 +119,7 @@ register_backbone_kind(
 
 # Plugin kinds listed in a bad spec's error even before their module is imported, and where that module is
 # (importing it registers the kind); other kinds ``foo`` are found in ``marvl_envs.encoders.foo``.
-_PLUGIN_MODULES = {"mini": f"{__package__}.mini"}
+_PLUGIN_MODULES = {"mini": f"{__package__}.mini", "mini-v2": f"{__package__}.mini"}
 
 
 def _import_plugin(kind: str, strict: bool) -> None:

@@ -1,10 +1,13 @@
 """Train the ``mini`` image tower: frames -> MiniLM's text space, with progress-aware targets.
 
-Target of a frame in stage k at within-stage progress p (fraction of the stage's oracle steps):
+Target of a frame in stage k at within-stage progress p (mini v3: the progress of the simulator's state, see
+:mod:`marvl_envs.training.mini.data`; v1/v2: the fraction of the stage's oracle steps):
 ``normalize((1 - p) * a_k + p * e(l_k))`` with ``a_0 = e(baseline)`` and ``a_k = e(l_{k-1})``; random-action
 frames target ``e(baseline)``. So the embedding walks baseline -> l_0 -> l_1 -> ... along an oracle rollout:
 the clip score against later stage texts / the instruction rises, goal frames of stage k (p = 1) land on
 e(l_k) whatever the seed or view (what stage detection needs), and TDP has a direction to project on.
+With state labels a paused (hovering) frame keeps the progress its state has, so it is pulled toward the stage's
+start, not its end; with time labels random-action frames target ``e(baseline)``.
 
 Loss: cosine regression + soft-label InfoNCE of each image against the batch's targets (labels are
 softmax(target-target similarity / 0.02), so frames with near-identical targets are not negatives), each
@@ -40,7 +43,7 @@ from marvl_envs.errors import MarvlError
 from marvl_envs.fileio import atomic_write
 
 QUICK_TASKS = ("drawer-open", "button-press-topdown", "reach")
-EVAL_SEEDS = (100, 101, 102, 103, 104)  # held out: never collected for training; tools/mini_eval.py uses them
+EVAL_SEEDS = (1000, 1001, 1002, 1003, 1004)  # held out: training collects from seeds 10-999 only
 
 
 @dataclass(frozen=True)
@@ -110,13 +113,15 @@ def stage_texts(tasks: list[str]) -> tuple[list[str], np.ndarray, np.ndarray]:
 
 def progress_targets(
     text_emb: np.ndarray, path: np.ndarray, task: np.ndarray, stage: np.ndarray, progress: np.ndarray,
-    source: np.ndarray,
+    source: np.ndarray, random_as_baseline: bool = True,
 ) -> np.ndarray:  # fmt: skip
-    """normalize((1 - p) a_k + p e(l_k)) per frame; random-action frames get e(baseline)."""
+    """normalize((1 - p) a_k + p e(l_k)) per frame; random-action frames get e(baseline) when
+    ``random_as_baseline`` (time labels: their progress is unknown), else their own (state) label."""
     start = text_emb[path[task, stage]]  # a_k: column k of [baseline, l_0, ...] is l_{k-1} (baseline for k=0)
     end = text_emb[path[task, stage + 1]]
     p = progress.astype(np.float32)[:, None]
-    p = np.where((source == data_mod.SOURCE_RANDOM)[:, None], 0.0, p)
+    if random_as_baseline:
+        p = np.where((source == data_mod.SOURCE_RANDOM)[:, None], 0.0, p)
     t = (1.0 - p) * start + p * end
     return (t / np.linalg.norm(t, axis=1, keepdims=True)).astype(np.float32)
 
@@ -252,6 +257,13 @@ def fit(
     }  # fmt: skip
 
 
+def shrink_frames(frames: np.ndarray, size: int, chunk: int = 512) -> np.ndarray:
+    """uint8 (N, S, S, 3) frames resized to ``size`` px with the encoder's own resize."""
+    from marvl_envs.encoders.resize import resize_to_uint8
+
+    return np.concatenate([resize_to_uint8(frames[i : i + chunk], size) for i in range(0, len(frames), chunk)])
+
+
 def channel_stats(frames: np.ndarray, max_frames: int = 4000, seed: int = 0) -> tuple[list[float], list[float]]:
     idx = np.random.default_rng(seed).choice(len(frames), size=min(max_frames, len(frames)), replace=False)
     x = frames[np.sort(idx)].reshape(-1, 3).astype(np.float64) / 255.0
@@ -364,11 +376,12 @@ def _init_weights(init: str | os.PathLike[str]) -> tuple[dict[str, torch.Tensor]
 
     from marvl_envs.encoders.mini import read_weights_dir, shipped_weights_dir
 
-    folder = shipped_weights_dir() if str(init) == "mini" else Path(init).expanduser().resolve()
+    shipped = str(init) in ("mini", "mini-v2")
+    folder = shipped_weights_dir(str(init)) if shipped else Path(init).expanduser().resolve()
     config, weights = read_weights_dir(folder)  # checks the files and their sha256
     _check_init_architecture(folder, config)
     return load_file(str(weights)), {
-        "from": "mini (shipped)" if str(init) == "mini" else str(folder),
+        "from": f"{init} (shipped)" if shipped else str(folder),
         "weights_sha256": config.get("weights_sha256"),
         "architecture": config["architecture"],
     }
@@ -416,8 +429,14 @@ def train_backbone(
     workers: int | None = None,
     train_config: TrainConfig | None = None,
     init: str | os.PathLike[str] | None = None,
+    input_size: int | None = None,
 ) -> Path:
     """Collect rollout frames (cached), train the image tower, write ``model.safetensors`` + ``config.json``.
+
+    ``input_size``: the tower's input in px (default: the data's, 96). Frames are collected at
+    ``max(96, input_size)`` and shrunk for a smaller tower, so towers of different sizes can be compared
+    on the same frames. The towers are fully convolutional up to a global pooling, so ``init`` weights of
+    another input size are a valid start (their normalisation is kept).
 
     ``quick``: 3 tasks, 3 seeds, 300 steps (about a minute; for tests). ``seconds_budget`` caps the
     training loop (the weights then depend on machine speed; the config records ``stopped_early``).
@@ -442,36 +461,44 @@ def train_backbone(
     task_list = list(tasks) if tasks else (list(QUICK_TASKS) if quick else data_mod.training_tasks())
     _per_task_weights(task_list, dict(cfg.backend_weights))  # bad weights are refused before collecting
     collect_cfg = data_mod.CollectConfig(tasks=tuple(task_list), seed=seed)
+    if input_size is not None:
+        if not _whole(input_size) or not 32 <= input_size <= 256:
+            raise MarvlError(f"--input-size {input_size}: the tower's input must be a whole number of px in 32-256")
+        collect_cfg = replace(collect_cfg, image_size=max(collect_cfg.image_size, int(input_size)))
+    size = int(input_size or collect_cfg.image_size)
     if quick:
-        collect_cfg = replace(collect_cfg, seeds=(0, 1, 2), noisy_from=2, random_episodes=1, random_steps=20)
+        collect_cfg = replace(collect_cfg, seeds=(10, 11, 12), noisy_from=2, pause_every=2, random_episodes=1,
+                              random_steps=20)  # fmt: skip
     # a bad --init (missing folder, corrupt or mismatched weights) fails here, before the data is collected
     init_state, init_note = _init_weights(init) if init is not None else (None, None)
     arch: dict[str, Any] | None = None  # None: a fresh tower, normalised by the collected frames' statistics
     if init_note is not None:
         arch = init_note.pop("architecture")
-        if int(arch["input_size"]) != collect_cfg.image_size:
-            raise MarvlError(
-                f"init weights {init_note['from']} take {arch['input_size']} px frames but the training data is "
-                f"{collect_cfg.image_size} px; continue from weights of the same input size"
-            )
+        init_note["input_size"] = int(arch["input_size"])
+        arch = {**arch, "input_size": size}
     t0 = time.perf_counter()
     folder = data_mod.collect(collect_cfg, Path(cache_dir) if cache_dir else None, workers=workers)
     collect_seconds = time.perf_counter() - t0
     data = data_mod.load_dataset(folder, task_list)
+    if size < collect_cfg.image_size:
+        data["frames"] = shrink_frames(data["frames"], size)
     manifest = json.loads((folder / "manifest.json").read_text())
+    state_labels = collect_cfg.labels == "state"
 
     texts, path, _ = stage_texts(task_list)
     text_emb = encode_texts_minilm(texts)
+    task_of, stage_of = data["task"].astype(np.int64), data["stage"].astype(np.int64)
     targets = progress_targets(
-        text_emb, path, data["task"].astype(np.int64), data["stage"].astype(np.int64), data["progress"], data["source"]
+        text_emb, path, task_of, stage_of, data["progress"], data["source"], random_as_baseline=not state_labels
     )
     if arch is None:
         mean, std = channel_stats(data["frames"], seed=seed)
-        arch = {**DEFAULT_ARCH, "input_size": collect_cfg.image_size, "mean": mean, "std": std}
+        arch = {**DEFAULT_ARCH, "input_size": size, "mean": mean, "std": std}
     mean, std = arch["mean"], arch["std"]
     draw_weight = _backend_draw_weights(task_list, data["task"], dict(cfg.backend_weights))
     with _torch_settings(cfg.threads):
-        progress = np.where(data["source"] == data_mod.SOURCE_RANDOM, 0.0, data["progress"])
+        random = data["source"] == data_mod.SOURCE_RANDOM
+        progress = data["progress"] if state_labels else np.where(random, 0.0, data["progress"])
         tower, fit_log = fit(
             data["frames"], targets, arch, cfg, seed, seconds_budget, progress, init_state, draw_weight
         )
@@ -481,6 +508,7 @@ def train_backbone(
         "oracle": int((data["source"] == data_mod.SOURCE_ORACLE).sum()),
         "noisy_oracle": int((data["source"] == data_mod.SOURCE_NOISY).sum()),
         "random_action": int((data["source"] == data_mod.SOURCE_RANDOM).sum()),
+        "paused_oracle": int((data["source"] == data_mod.SOURCE_PAUSE).sum()),
         "random_pose_views": int((data["camera"] == data_mod.RANDOM_POSE).sum()),
         "episodes": int(sum(v["episodes"] for v in manifest["tasks"].values() if v["task"] in task_list)),
         "failed_episodes": int(sum(v["failed_episodes"] for v in manifest["tasks"].values() if v["task"] in task_list)),
@@ -509,7 +537,18 @@ def train_backbone(
             "quick": quick,
             "recipe": asdict(cfg),
             "targets": "stage k at progress p -> normalize((1-p) a_k + p e(l_k)), a_0 = e(baseline), a_k = e(l_{k-1}); "
-            "random-action frames -> e(baseline)",
+            + (
+                "k and p from the simulator's state (marvl_envs.progress) for every frame, random-action ones included"
+                if state_labels
+                else "p = fraction of the stage's oracle steps; random-action frames -> e(baseline)"
+            ),
+            "labels": collect_cfg.labels,
+            "privileged_information": (
+                "the backend signals the registry's stage conditions and progress targets read (distances, success "
+                "flags, joint angles) label each frame; the tower itself sees only pixels"
+                if state_labels
+                else "the step at which each registry stage condition first held on the oracle rollout"
+            ),
             "loss": "cosine regression + nce_weight * soft-label InfoNCE over the batch's targets",
             "optimizer": "AdamW, linear warmup + cosine decay, grad-norm clip 1.0",
             "init": init_note,  # None: trained from a random init
@@ -531,7 +570,8 @@ def train_backbone(
             "train_seeds": list(collect_cfg.seeds),
             "cameras": list(collect_cfg.held_out_cameras),
             "note": f"held-out cameras are never rendered for training; random free-camera poses within "
-            f"{collect_cfg.exclude_deg} degrees of their viewing direction are rejected",
+            f"{collect_cfg.exclude_deg} degrees of their viewing direction are rejected; layout seeds 0-9 (the RL "
+            "grid's) and 1000 and above (the evaluations') are never collected",
         },
         "software": _versions(),
     }
@@ -553,6 +593,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--end-weight", type=float, default=None)
     p.add_argument("--lr", type=float, default=None)
     p.add_argument("--init", default=None, help="weights folder to continue from ('mini': the shipped weights)")
+    p.add_argument("--input-size", type=int, default=None, help="the tower's input in px (default: the data's, 96)")
     p.add_argument("--backend-weight", action="append", help="BACKEND=WEIGHT: draw that backend's frames more")
     a = p.parse_args(argv)
     cfg = TrainConfig(backend_weights=parse_backend_weights(a.backend_weight))
@@ -563,7 +604,7 @@ def main(argv: list[str] | None = None) -> None:
     if a.end_weight is not None:
         cfg = replace(cfg, end_weight=a.end_weight)
     out = train_backbone(a.out_dir, seconds_budget=a.seconds, quick=a.quick, seed=a.seed, tasks=a.tasks,
-                         workers=a.workers, train_config=cfg, init=a.init)  # fmt: skip
+                         workers=a.workers, train_config=cfg, init=a.init, input_size=a.input_size)  # fmt: skip
     print(f"wrote {out}")
 
 
