@@ -124,7 +124,7 @@ def main() -> None:
         return
     import marvl_envs  # noqa: F401  (registers the ids; torch-free: the timed children import the rest)
     from marvl_envs import catalog
-    from marvl_envs.sim import backend
+    from marvl_envs.backends import backend
 
     load = os.getloadavg()[0]
     print(f"machine: {platform.machine()}, {os.cpu_count()} CPUs; load average at start {load:.1f}")

@@ -13,8 +13,8 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from marvl_envs import catalog
+from marvl_envs.backends import PYBULLET_RENDERERS
 from marvl_envs.errors import MarvlError, unknown_choice
-from marvl_envs.sim import PYBULLET_RENDERERS
 from marvl_envs.specs import RENDER_QUALITIES
 
 
@@ -184,7 +184,7 @@ def cmd_eval_reward(args: argparse.Namespace) -> int:
 def cmd_train_backbone(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
-    from marvl_envs.sim import backend
+    from marvl_envs.backends import backend
     from marvl_envs.training.mini.data import training_tasks
     from marvl_envs.training.mini.train import TrainConfig, parse_backend_weights, train_backbone
 

@@ -14,10 +14,10 @@ from collections.abc import Mapping
 from typing import TYPE_CHECKING, Any
 
 from marvl_envs import catalog
+from marvl_envs.backends import SimOptions, backend
 from marvl_envs.episode_goals import EpisodeGoals, FixedGoals, GoalSource
 from marvl_envs.reward.modes import RewardMode, resolve_params
 from marvl_envs.reward.vlm import FrameSetup, VlmReward
-from marvl_envs.sim import SimOptions, backend
 from marvl_envs.specs import CameraSpec, TaskSpec
 
 if TYPE_CHECKING:

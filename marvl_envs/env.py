@@ -21,6 +21,7 @@ import numpy as np
 from gymnasium import spaces
 
 from marvl_envs import catalog
+from marvl_envs.backends import SimOptions, backend
 from marvl_envs.compose import build_encoder, build_vlm_reward, make_adapter
 from marvl_envs.errors import MarvlError, unknown_choice, unknown_option
 from marvl_envs.registry import REWARD_PARAMS, camera_from_mapping
@@ -29,7 +30,6 @@ from marvl_envs.reward.pipeline import StageEmbeddings
 from marvl_envs.reward.shaping import Shaping, check_task_reward, task_reward_of
 from marvl_envs.reward.state import StateReward, task_progress
 from marvl_envs.reward.vlm import FrameSetup
-from marvl_envs.sim import SimOptions, backend
 from marvl_envs.sim.base import SimAdapter
 from marvl_envs.specs import GOAL_MODES, GOAL_OBSERVATIONS, LAYOUTS, RENDER_QUALITIES, CameraSpec
 

@@ -23,12 +23,12 @@ from pathlib import Path
 from types import MappingProxyType
 from typing import Any
 
+from marvl_envs.backends import BACKENDS as BACKEND_TABLE
+from marvl_envs.backends import PYBULLET_RENDERERS
 from marvl_envs.conditions import Condition, ConditionError
 from marvl_envs.errors import MarvlError, RegistryError, closest_first
 from marvl_envs.progress import ProgressTarget
 from marvl_envs.reward.modes import MODES, RewardParams
-from marvl_envs.sim import BACKENDS as BACKEND_TABLE
-from marvl_envs.sim import PYBULLET_RENDERERS
 from marvl_envs.specs import (
     CAMERA_KINDS,
     GOAL_MODES,

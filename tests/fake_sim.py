@@ -1,7 +1,7 @@
 """A fake simulator backend for glue tests: a dot on a plane, rendered with numpy (no MuJoCo, no PyBullet).
 
 It is also the proof of the architecture's claim: a backend is one ``SimAdapter`` module + one
-``marvl_envs.sim.Backend`` entry + registry TOML (``fake_backend/fake.toml``); nothing else in the
+``marvl_envs.backends.Backend`` entry + registry TOML (``fake_backend/fake.toml``); nothing else in the
 package knows about it. ``install()`` registers it once per process and returns the new env ids.
 """
 
@@ -16,7 +16,7 @@ import numpy as np
 from gymnasium import spaces
 
 import marvl_envs
-from marvl_envs.sim import Backend, SimOptions, register_backend
+from marvl_envs.backends import Backend, SimOptions, register_backend
 from marvl_envs.sim.base import SimAdapter
 from marvl_envs.specs import CameraSpec, SuiteSpec, TaskSpec
 

@@ -1,4 +1,4 @@
-"""The backend table (marvl_envs.sim): one entry per backend drives make_adapter and the registry checks."""
+"""The backend table (marvl_envs.backends): one entry per backend drives make_adapter and the registry checks."""
 
 from __future__ import annotations
 
@@ -9,8 +9,8 @@ import textwrap
 import pytest
 
 from marvl_envs import catalog
+from marvl_envs.backends import BACKENDS, SimOptions, backend
 from marvl_envs.errors import MarvlError
-from marvl_envs.sim import BACKENDS, SimOptions, backend
 
 
 def run_python(code: str) -> subprocess.CompletedProcess[str]:
@@ -52,7 +52,7 @@ def test_a_missing_simulator_names_the_extra_to_install(name, module, env_id):
         import sys
         sys.modules[{module!r}] = None
         import gymnasium as gym, marvl_envs
-        from marvl_envs.sim import MissingBackendError
+        from marvl_envs.backends import MissingBackendError
         try:
             gym.make({env_id!r}, reward="sparse")
         except MissingBackendError as e:
@@ -68,7 +68,7 @@ def test_options_a_backend_lacks_are_refused_before_its_simulator_is_imported():
     out = run_python(
         """
         import sys
-        from marvl_envs.sim import SimOptions, backend
+        from marvl_envs.backends import SimOptions, backend
         for name, opts in [("metaworld", SimOptions(observation="dict")),
                            ("metaworld", SimOptions(pybullet_renderer="egl")),
                            ("panda", SimOptions(goal_observation="hidden"))]:
@@ -93,3 +93,18 @@ def test_options_each_backend_has_pass_and_unknown_backends_are_named():
     backend("panda").check_options(SimOptions(observation="dict", pybullet_renderer="tiny"))
     with pytest.raises(MarvlError, match=r"backend.*'isaac-lab'"):
         backend("isaac-lab")
+
+
+def test_the_table_is_data_outside_sim_and_sim_still_re_exports_it():
+    """``marvl_envs.backends`` holds the table; ``marvl_envs.sim`` (the adapters) re-exports its names unchanged,
+    so code written against ``from marvl_envs.sim import BACKENDS, backend, register_backend`` keeps working."""
+    import marvl_envs.backends as table
+    import marvl_envs.sim as sim
+
+    assert set(table.__all__) <= set(sim.__all__)
+    for name in table.__all__:
+        assert getattr(sim, name) is getattr(table, name), name
+    assert sim.BACKENDS is BACKENDS and sim.backend("panda") is BACKENDS["panda"]
+    builtin = ("metaworld", "panda", "fetch", "kitchen")
+    for name in builtin:  # every built-in adapter lives in sim/, named by path (imported only at make)
+        assert BACKENDS[name].adapter.startswith(f"marvl_envs.sim.{name}:"), name

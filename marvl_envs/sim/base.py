@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 from gymnasium import spaces
 
-from marvl_envs.sim import SimOptions
+from marvl_envs.backends import SimOptions
 from marvl_envs.specs import CameraSpec, SuiteSpec, TaskSpec
 
 

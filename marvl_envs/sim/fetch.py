@@ -31,8 +31,8 @@ from typing import Any
 import numpy as np
 from gymnasium import spaces
 
+from marvl_envs.backends import FETCH_GYM_IDS, FETCH_SIGNALS, SimOptions
 from marvl_envs.errors import unknown_choice
-from marvl_envs.sim import FETCH_GYM_IDS, FETCH_SIGNALS, SimOptions
 from marvl_envs.sim.base import OBSERVATION_FORMS, SimAdapter, format_goal_observation, goal_observation_space
 from marvl_envs.sim.fetch_oracles import fetch_signals, make_fetch_oracle
 from marvl_envs.sim.mujoco_frames import MujocoFrames, check_display, exact_state, restore_exact_state

@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from marvl_envs.sim import FETCH_GYM_IDS, FETCH_SIGNALS, FETCH_TASKS  # the vocabulary: the backend table
+from marvl_envs.backends import FETCH_GYM_IDS, FETCH_SIGNALS, FETCH_TASKS  # the vocabulary: the backend table
 
 # the module docstring's measurement, successes out of seeds 0..19 (tests/test_fetch.py checks seeds 0..4)
 MEASURED_SUCCESS = {"reach": 20, "push": 19, "slide": 10, "pick-and-place": 20}

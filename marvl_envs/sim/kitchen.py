@@ -31,8 +31,8 @@ from typing import Any
 import numpy as np
 from gymnasium import spaces
 
+from marvl_envs.backends import KITCHEN_SIGNALS, KITCHEN_SUBTASKS, SimOptions, kitchen_signal_name
 from marvl_envs.errors import MarvlError, unknown_choice
-from marvl_envs.sim import KITCHEN_SIGNALS, KITCHEN_SUBTASKS, SimOptions, kitchen_signal_name
 from marvl_envs.sim.base import OBSERVATION_FORMS, SimAdapter
 from marvl_envs.sim.mujoco_frames import MujocoFrames, check_display, exact_state, restore_exact_state
 from marvl_envs.specs import CameraSpec, SuiteSpec, TaskSpec

@@ -26,8 +26,8 @@ from typing import Any
 import numpy as np
 from gymnasium import spaces
 
+from marvl_envs.backends import SimOptions, backend
 from marvl_envs.errors import unknown_choice
-from marvl_envs.sim import SimOptions, backend
 from marvl_envs.sim.base import SimAdapter
 from marvl_envs.sim.metaworld_signals import METAWORLD_SIGNALS, metaworld_signals
 from marvl_envs.sim.mujoco_frames import (  # noqa: F401  (RENDER_SETTINGS, free_camera: re-exported for tests)

@@ -11,9 +11,9 @@ from typing import Any
 import numpy as np
 
 # the vocabulary lives in the backend table, so the registry checks files without this module
-from marvl_envs.sim import METAWORLD_INFO_SIGNALS as INFO_SIGNALS
-from marvl_envs.sim import METAWORLD_SIGNALS as METAWORLD_SIGNALS
-from marvl_envs.sim import METAWORLD_TASKS as METAWORLD_TASKS
+from marvl_envs.backends import METAWORLD_INFO_SIGNALS as INFO_SIGNALS
+from marvl_envs.backends import METAWORLD_SIGNALS as METAWORLD_SIGNALS
+from marvl_envs.backends import METAWORLD_TASKS as METAWORLD_TASKS
 
 
 def metaworld_signals(

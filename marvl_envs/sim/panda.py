@@ -34,8 +34,8 @@ from typing import Any
 import numpy as np
 from gymnasium import spaces
 
+from marvl_envs.backends import PYBULLET_RENDERERS, SimOptions
 from marvl_envs.errors import MarvlError, unknown_choice
-from marvl_envs.sim import PYBULLET_RENDERERS, SimOptions
 from marvl_envs.sim.base import (
     OBSERVATION_FORMS,
     SimAdapter,

@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from marvl_envs.sim import PANDA_GYM_IDS, PANDA_SIGNALS, PANDA_TASKS  # the vocabulary: the backend table
+from marvl_envs.backends import PANDA_GYM_IDS, PANDA_SIGNALS, PANDA_TASKS  # the vocabulary: the backend table
 
 _NAMES = {"reach": (), "stack": ("object1", "object2")}  # sim body names; other tasks: ("object",)
 

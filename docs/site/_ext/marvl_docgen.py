@@ -433,7 +433,7 @@ def rl_tables() -> str:
 
 def fragments(srcdir: Path) -> dict[str, str]:
     from marvl_envs import catalog
-    from marvl_envs.sim import BACKENDS
+    from marvl_envs.backends import BACKENDS
 
     reg = catalog.registry()
     gen = srcdir / "_generated"

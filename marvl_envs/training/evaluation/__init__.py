@@ -117,11 +117,11 @@ def evaluate_reward(
     from tqdm.auto import tqdm
 
     from marvl_envs import catalog
+    from marvl_envs.backends import SimOptions, backend
     from marvl_envs.encoders import get_encoder, resolve_backbone
     from marvl_envs.env import check_image_size
     from marvl_envs.errors import MarvlError, unknown_choice
     from marvl_envs.reward.modes import MODES, resolve_params
-    from marvl_envs.sim import SimOptions, backend
     from marvl_envs.training.evaluation.harness import evaluate_task, separability
     from marvl_envs.training.evaluation.report import summarise, summarise_failures, versions, write_json
 

@@ -58,9 +58,9 @@ from typing import Any
 import numpy as np
 
 from marvl_envs import catalog
+from marvl_envs.backends import BACKENDS
 from marvl_envs.errors import MarvlError, unknown_choice
 from marvl_envs.fileio import atomic_write
-from marvl_envs.sim import BACKENDS
 from marvl_envs.specs import RENDER_QUALITIES, CameraSpec
 from marvl_envs.training.evaluation import PAPER_TASKS
 
