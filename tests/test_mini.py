@@ -193,6 +193,24 @@ def test_progress_targets_interpolate_between_stage_texts():
     np.testing.assert_allclose(t[3], e[1])  # random-action frame: progress 0 of its stage
 
 
+def test_goal_like_frames_weigh_the_same_under_both_label_kinds():
+    from marvl_envs.training.mini.train import end_progress
+
+    # stage 0 mid-way, stage 0's goal frame as each label kind writes it, a random-action frame
+    state = {
+        "stage": np.array([0, 1, 1, 0]),
+        "progress": np.array([0.5, 0.0, 0.4, 0.3]),
+        "source": np.array([0, 0, 0, 2]),
+    }
+    np.testing.assert_allclose(end_progress(state, state_labels=True), [0.5, 1.0, 0.4, 0.3])
+    time = {
+        "stage": np.array([0, 0, 1, 0]),
+        "progress": np.array([0.5, 1.0, 0.4, 0.3]),
+        "source": np.array([0, 0, 0, 2]),
+    }
+    np.testing.assert_allclose(end_progress(time, state_labels=False), [0.5, 1.0, 0.4, 0.0])
+
+
 # -- quality of the shipped weights -------------------------------------------------------------------------------
 def spearman(x: np.ndarray, y: np.ndarray) -> float:
     rx, ry = np.argsort(np.argsort(x)), np.argsort(np.argsort(y))

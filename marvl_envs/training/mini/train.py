@@ -257,6 +257,20 @@ def fit(
     }  # fmt: skip
 
 
+def end_progress(data: dict[str, np.ndarray], state_labels: bool) -> np.ndarray:
+    """How goal-like each frame's target is, for ``end_weight``: 1 where the target is a stage text itself.
+
+    With state labels the frame at which stage k ends is labelled (k + 1, 0), whose target a_{k+1} = e(l_k) is
+    stage k's goal, so frames at progress 0 of a later stage count as fully goal-like (hovering next to the
+    object *is* the goal of "move to the object"); with time labels it is (k, 1), and random-action frames
+    (target e(baseline)) count 0.
+    """
+    progress = data["progress"].astype(np.float32)
+    if state_labels:
+        return np.where((data["stage"] > 0) & (progress == 0.0), 1.0, progress).astype(np.float32)
+    return np.where(data["source"] == data_mod.SOURCE_RANDOM, 0.0, progress).astype(np.float32)
+
+
 def shrink_frames(frames: np.ndarray, size: int, chunk: int = 512) -> np.ndarray:
     """uint8 (N, S, S, 3) frames resized to ``size`` px with the encoder's own resize."""
     from marvl_envs.encoders.resize import resize_to_uint8
@@ -497,11 +511,10 @@ def train_backbone(
     mean, std = arch["mean"], arch["std"]
     draw_weight = _backend_draw_weights(task_list, data["task"], dict(cfg.backend_weights))
     with _torch_settings(cfg.threads):
-        random = data["source"] == data_mod.SOURCE_RANDOM
-        progress = data["progress"] if state_labels else np.where(random, 0.0, data["progress"])
         tower, fit_log = fit(
-            data["frames"], targets, arch, cfg, seed, seconds_budget, progress, init_state, draw_weight
-        )
+            data["frames"], targets, arch, cfg, seed, seconds_budget, end_progress(data, state_labels), init_state,
+            draw_weight,
+        )  # fmt: skip
 
     counts = {
         "frames": len(data["frames"]),
