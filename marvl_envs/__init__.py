@@ -8,6 +8,7 @@ Importing the package registers every id declared by the registry files (no simu
     env = gym.make("MARVL-panda-push-v0")           # Panda-Gym
 
 ``gym.make("marvl_envs:MARVL-drawer-open-v0")`` imports the package for clients that only take an id.
+:func:`register_file` adds tasks and cameras, :func:`register_reward_mode` a reward mode.
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ if os.environ["MUJOCO_GL"] in ("egl", "osmesa"):
 
 from marvl_envs import catalog
 from marvl_envs.errors import MarvlError, RegistryError, UnknownChoiceError, UnknownOptionError
+from marvl_envs.reward.modes import RewardMode, register_reward_mode
 
 __version__ = "0.1.0"  # the one version source: pyproject.toml reads it ([tool.hatch.version])
 
@@ -54,9 +56,11 @@ __all__ = [
     "ENV_IDS",
     "MarvlError",
     "RegistryError",
+    "RewardMode",
     "UnknownChoiceError",
     "UnknownOptionError",
     "__version__",
     "env_id",
     "register_file",
+    "register_reward_mode",
 ]

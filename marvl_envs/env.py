@@ -132,7 +132,8 @@ class MarvlEnv(gym.Env):
         camera: a camera name declared for the task's suite, or an inline pose as a dict
             (``{"position": [...], "lookat": [...], "fovy": 45}`` for MuJoCo, ``{"target": [...],
             "distance": 1, "yaw": 90, "pitch": -30}`` for PyBullet). Default: the suite's.
-        reward: reward mode (see ``marvl_envs.reward.modes``); default from the registry (``marvl``).
+        reward: reward mode, a name in :data:`marvl_envs.reward.modes.MODES` (built-in, or added with
+            :func:`marvl_envs.reward.modes.register_reward_mode`); default from the registry (``marvl``).
             ``marvl-state`` and ``progress`` are perfect-perception controls that score the simulator's state
             (``marvl_envs.reward.state``): upper-bound diagnostics, not rewards for real robots.
         backbone: encoder spec (``openclip:ViT-B-32@laion2b_s34b_b79k``, ``mini``, ``tiny-random``,
@@ -168,7 +169,8 @@ class MarvlEnv(gym.Env):
             ``openvino`` (CPU, fp32; docs/site/performance.md, "Encoders").
         task_reward: the sparse task reward's convention: ``"success"`` (1 on success, else 0; the paper's
             text) or ``"success-1"`` (-1 on every step, 0 on success; the paper's code, FuRL's). Every shaped
-            mode adds ``rho *`` its shaping to it; ``dense`` is the backend's own reward.
+            mode adds ``rho *`` its shaping to it; a mode with ``backend_reward`` (``dense``) starts from the
+            backend's own reward instead.
         shaping: ``"absolute"`` (``rho * r_vlm``, the paper's) or ``"potential"`` (``rho * (gamma * r_vlm(t) -
             r_vlm(t-1))``, potential-based: pays nothing for standing still); see ``marvl_envs.reward.shaping``.
         gamma: the learner's discount, for ``shaping="potential"`` (required there, refused otherwise).
@@ -448,9 +450,9 @@ class MarvlEnv(gym.Env):
             "r_task": r_task,
             "dense_reward": self.sim.dense_reward(backend_info),
         }
-        if self.mode.name == "dense":
-            reward = info["dense_reward"]
-        elif self.mode.shaped:
+        # the base reward: the task reward, or the backend's own dense reward (the mode's flag, reward/modes.py)
+        base = info["dense_reward"] if self.mode.backend_reward else r_task
+        if self.mode.shaped:
             if self.reward_model is not None:
                 assert embedding is not None
                 r_vlm, diagnostics = self.reward_model.step(embedding)
@@ -461,10 +463,10 @@ class MarvlEnv(gym.Env):
                 r_vlm, diagnostics = self.state_reward.step(self.sim.signals())
             r_shaping = self.shaping.term(self._potential, r_vlm, terminated)
             self._potential = r_vlm
-            reward = r_task + self.params.rho * r_shaping
+            reward = base + self.params.rho * r_shaping
             info.update(diagnostics, r_vlm=r_vlm, r_shaping=r_shaping)
         else:
-            reward = r_task
+            reward = base
         truncated = self._steps >= self.max_episode_steps and not terminated
         self._needs_reset = terminated or truncated
         return partial.obs, float(reward), terminated, truncated, info

@@ -18,6 +18,7 @@ from tqdm.auto import tqdm
 
 from marvl_envs import catalog
 from marvl_envs.errors import MarvlError
+from marvl_envs.reward.modes import get_mode
 
 
 def load_sb3_model(path: Path) -> Any:
@@ -56,7 +57,7 @@ def evaluate_on_cameras(
         kwargs: dict[str, Any] = {"reward": reward}
         if layout_seed is not None:
             kwargs["layout_seed"] = layout_seed
-        if reward not in ("sparse", "dense"):
+        if get_mode(reward).shaped:  # a mode with a shaping term: its backbone and calibration
             kwargs.update(backbone=backbone, calibration="auto")
         env = gym.make(catalog.env_id(task, camera), **kwargs)
         successes: list[bool] = []

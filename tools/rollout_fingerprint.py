@@ -6,8 +6,8 @@ Run it on two checkouts and compare the JSON files; the rewards are written as e
     PYTHONPATH=. python tools/rollout_fingerprint.py new.json
     python tools/rollout_fingerprint.py --compare old.json new.json
 
-Covers the offline backbones (mini, tiny-random), fixed and episode goals, Meta-World and Panda, and an
-ungated mode; 40 seeded random-action steps each.
+Covers the offline backbones (mini, tiny-random), fixed and episode goals, Meta-World and Panda, and every
+built-in reward mode (with its calibration key); 40 seeded random-action steps each.
 """
 
 from __future__ import annotations
@@ -31,10 +31,22 @@ CASES: list[tuple[str, dict[str, Any]]] = [
     ("MARVL-panda-push-v0", {"backbone": "mini", "calibration_steps": 20}),
     ("MARVL-button-press-topdown-v0", {"reward": "dense"}),
 ]
+# every built-in reward mode on a three-stage task (tiny-random; short calibration so the gated modes gate). Listed
+# here, not read from marvl_envs.reward.modes, so the tool also runs on checkouts from before the mode table
+BUILTIN_MODES = ("sparse", "dense", "clip", "vlmrm", "tdp", "tdp+cts", "marvl", "marvl-no-tdp", "marvl-no-stages",
+                 "marvl-no-cts", "marvl-state", "progress")  # fmt: skip
+CASES += [("MARVL-door-open-v0", {"backbone": "tiny-random", "reward": m, "calibration_steps": 6})
+          for m in BUILTIN_MODES]  # fmt: skip
 
 
 def sha(data: bytes) -> str:
     return hashlib.sha256(data).hexdigest()
+
+
+def calibration_key(env: Any) -> str | None:
+    """What a calibration file for this env is keyed by (None for a mode with no threshold)."""
+    model = env.reward_model if env.reward_model is not None else getattr(env, "state_reward", None)
+    return None if model is None else repr(model.calibration_key())
 
 
 def fingerprint(steps: int = 40) -> dict[str, Any]:
@@ -54,6 +66,7 @@ def fingerprint(steps: int = 40) -> dict[str, Any]:
             "infos": sha(json.dumps(infos, sort_keys=True).encode()),
             "obs": sha(np.asarray(obs).tobytes()),
             "frame": sha(env.unwrapped.sim.render().tobytes()),
+            "calibration_key": calibration_key(env.unwrapped),
         }
         env.close()
     return out

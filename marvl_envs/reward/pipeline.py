@@ -24,9 +24,10 @@ from typing import Any
 
 import numpy as np
 
+from marvl_envs.errors import MarvlError
 from marvl_envs.reward.gating import OnlineCalibrator, cts_gate
-from marvl_envs.reward.modes import RewardMode, RewardParams
-from marvl_envs.reward.projection import cosine, tdp_score, vlmrm_score
+from marvl_envs.reward.modes import SCORE_KINDS, RewardMode, RewardParams
+from marvl_envs.reward.projection import StageScore, cosine
 from marvl_envs.reward.stages import StageTracker, staged_reward
 
 
@@ -64,6 +65,14 @@ class RewardPipeline:
         embeddings: StageEmbeddings,
         calibrator: OnlineCalibrator | None = None,
     ) -> None:
+        kind = mode.score_kind
+        if kind is None or kind.function is None:
+            raise MarvlError(
+                f"reward mode {mode.name!r} scores no frame (score={mode.score!r}); a RewardPipeline needs a mode "
+                f"whose score reads the frame: {[k for k, v in SCORE_KINDS.items() if v.function is not None]}"
+            )
+        self._score_of: StageScore = kind.function  # the score kind's function (reward/modes.py, SCORE_KINDS)
+        self._uses_start = kind.uses_start
         self.mode, self.params, self.emb = mode, params, embeddings
         n = embeddings.n_stages
         self.tracker = StageTracker(n, params.stage_threshold, params.patience)
@@ -88,12 +97,9 @@ class RewardPipeline:
         return np.array([self._score(frame, k) for k in range(self.emb.n_stages)])
 
     def _score(self, frame: np.ndarray, k: int) -> float:
-        text, p = self.emb.texts[k], self.params
-        if self.mode.score == "tdp":
-            return float(tdp_score(frame, self.start_of(k), self.emb.goals[k], text, self.emb.baseline, p.alpha))
-        if self.mode.score == "vlmrm":
-            return float(vlmrm_score(frame, text, self.emb.baseline, p.alpha))
-        return float(cosine(frame, text))
+        emb = self.emb
+        start = self.start_of(k) if self._uses_start else None
+        return float(self._score_of(frame, start, emb.goals[k], emb.texts[k], emb.baseline, self.params.alpha))
 
     def value(self, frame: np.ndarray) -> float:
         """The r_vlm ``frame`` would earn in the current stage, with no side effect (no calibration sample, no

@@ -16,6 +16,8 @@ Example:
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 from numpy.typing import ArrayLike
 
@@ -136,6 +138,34 @@ def vlmrm_score(e_obs: ArrayLike, e_text: ArrayLike, e_baseline: ArrayLike, alph
     else:
         p = project_onto_direction(diff, d, alpha)
     return _scalar_or_array(1.0 - 0.5 * np.sum(p * p, axis=-1))
+
+
+# --- the stage scores: one per frame score kind (marvl_envs.reward.modes.SCORE_KINDS), one signature ---------------
+# (frame, stage start, stage goal image, stage text, baseline text, alpha) -> the frame's score in that stage; every
+# argument an embedding (D,) but alpha; ``start`` is None for a kind that does not read it (ScoreKind.uses_start)
+StageScore = Callable[[np.ndarray, np.ndarray | None, np.ndarray, np.ndarray, np.ndarray, float], Score]
+
+
+def cosine_stage_score(
+    frame: np.ndarray, start: np.ndarray | None, goal: np.ndarray, text: np.ndarray, baseline: np.ndarray, alpha: float
+) -> Score:
+    """Score kind ``cosine``: :func:`cosine` of the frame and the stage text (raw CLIP, VLM-RM style)."""
+    return cosine(frame, text)
+
+
+def tdp_stage_score(
+    frame: np.ndarray, start: np.ndarray | None, goal: np.ndarray, text: np.ndarray, baseline: np.ndarray, alpha: float
+) -> Score:
+    """Score kind ``tdp``: :func:`tdp_score` of the frame against the stage's start and goal and its text."""
+    assert start is not None, "the tdp score reads the stage's start (ScoreKind.uses_start)"
+    return tdp_score(frame, start, goal, text, baseline, alpha)
+
+
+def vlmrm_stage_score(
+    frame: np.ndarray, start: np.ndarray | None, goal: np.ndarray, text: np.ndarray, baseline: np.ndarray, alpha: float
+) -> Score:
+    """Score kind ``vlmrm``: :func:`vlmrm_score` of the frame against the stage text and the baseline."""
+    return vlmrm_score(frame, text, baseline, alpha)
 
 
 def progress_coordinate(e_obs: ArrayLike, e_start: ArrayLike, e_goal: ArrayLike) -> Score:

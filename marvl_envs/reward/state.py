@@ -17,10 +17,11 @@ from typing import Any
 import numpy as np
 
 from marvl_envs.digest import short_digest
+from marvl_envs.errors import MarvlError
 from marvl_envs.progress import StageProgress, TaskProgress
 from marvl_envs.reward.calibration import CalibrationKey, find_calibration, load_calibration
 from marvl_envs.reward.gating import OnlineCalibrator, cts_gate
-from marvl_envs.reward.modes import RewardMode, RewardParams
+from marvl_envs.reward.modes import SCORE_KINDS, RewardMode, RewardParams
 from marvl_envs.reward.stages import staged_reward
 from marvl_envs.specs import TaskSpec
 
@@ -54,6 +55,12 @@ class StateReward:
         calibration: str | os.PathLike[str] | None = None,
     ) -> None:
         """``calibration``: a ``marvl calibrate`` file, ``"auto"`` or None (online), as for the VLM modes."""
+        if not mode.from_state:
+            kinds = [k for k, v in SCORE_KINDS.items() if v.reads == "state"]
+            raise MarvlError(
+                f"reward mode {mode.name!r} does not score the simulator's state (score={mode.score!r}); a "
+                f"StateReward needs a mode whose score reads the state: {kinds}"
+            )
         self.mode, self.params, self.progress, self.task = mode, params, progress, task
         self._calibration = calibration
         # one threshold per layout, as the VLM pipeline has (theta is only used on the layout it was measured on)

@@ -5,15 +5,17 @@ At ``builder-inited`` (before Sphinx reads a page) it writes Markdown fragments 
 
 - ``suites.md``: one row per suite (backend, extra, tasks, cameras, ids), from ``catalog.registry()``
 - ``suites/<suite>.md``: each camera with its start frame, and every task with its stages and ids
-- ``reward-modes.md``: ``marvl_envs.reward.modes.MODES`` (descriptions from that module's docstring table)
+- ``reward-modes.md``: ``marvl_envs.reward.modes.MODES``, every field and each mode's description
+- ``score-kinds.md``: ``marvl_envs.reward.modes.SCORE_KINDS``, the scores a mode chooses from
 - ``make-options.md``: ``marvl_envs.env.make_options()`` with ``MarvlEnv``'s docstring and defaults
 - ``reward-defaults.md``: ``RewardParams`` and the registry's ``[reward]`` / ``by_backbone`` values
 - ``registry-keys.md``: camera keys per kind, reward keys, and each backend's stage-condition signals
 - ``cli.md``: every ``marvl`` subcommand, from ``marvl_envs.cli.build_parser()``
 - ``rl-tables.md``: the RL grid's two tables, drawn from ``docs/rl/results.csv`` by ``examples/plot_rl.py``
 
-Something the docs cannot describe (a suite without its page, an option or a mode without a docstring entry)
-is a Sphinx warning, so the ``-W`` build fails instead of shipping a page that fell behind the code.
+Something the docs cannot describe (a suite without its page, an option without a docstring entry, a mode
+without a description) is a Sphinx warning, so the ``-W`` build fails instead of shipping a page that fell behind
+the code.
 A fragment is rewritten only when its text changes, so an unchanged build stays incremental.
 """
 
@@ -184,42 +186,43 @@ def suite_page(reg: Any, backends: Any, name: str, fragment: Path) -> str:
 # --- rewards and options -------------------------------------------------------------------------------------------
 
 
-def docstring_table(doc: str) -> dict[str, str]:
-    """{first column: last column} of the simple RST table in a module docstring."""
-    rows: dict[str, str] = {}
-    rules = [i for i, line in enumerate(doc.splitlines()) if re.fullmatch(r"=+( +=+)+", line.strip())]
-    lines = doc.splitlines()
-    if len(rules) >= 3:
-        widths = [m.span() for m in re.finditer(r"=+", lines[rules[0]])]
-        for line in lines[rules[1] + 1 : rules[2]]:
-            if line.strip():
-                first = line[widths[0][0] : widths[0][1]].strip()
-                rows[first] = line[widths[-1][0] :].strip()
-    return rows
-
-
 def reward_modes() -> str:
+    """The mode table, from :data:`marvl_envs.reward.modes.MODES` (every field and each mode's description)."""
     from marvl_envs.reward import modes
 
-    described = docstring_table(modes.__doc__ or "")
     rows = []
     for name, mode in modes.MODES.items():
-        if name not in described:
-            logger.warning(f"marvl_docgen: reward mode {name!r} has no row in marvl_envs.reward.modes' docstring")
-        stages = "multi" if mode.multi_stage else ("single" if mode.shaped else "-")
-        score = mode.score if mode.shaped else "-"
+        if not mode.description:
+            logger.warning(f"marvl_docgen: reward mode {name!r} has no description (RewardMode.description)")
+        shaped = mode.shaped
         rows.append(
             [
                 code(name),
-                stages,
-                score,
-                ("yes" if mode.gated else "no") if mode.shaped else "-",
+                "backend's dense" if mode.backend_reward else "task",
+                code(mode.score) if shaped else "-",
+                ("multi" if mode.multi_stage else "single") if shaped else "-",
+                ("yes" if mode.gated else "no") if shaped else "-",
                 "yes" if mode.uses_vlm else "no",
-                described.get(name, ""),
+                mode.description,
             ]
         )
-    head = ["mode", "stages", "score", "CTS gate", "renders + encodes frames", "what it is"]
+    head = ["mode", "base reward", "score", "stages", "CTS gate", "renders + encodes frames", "what it is"]
     return table(head, rows)
+
+
+def score_kinds() -> str:
+    """The closed set of score kinds a mode chooses from (:data:`marvl_envs.reward.modes.SCORE_KINDS`)."""
+    from marvl_envs.reward import modes
+
+    rows = []
+    for name, kind in modes.SCORE_KINDS.items():
+        computed = (
+            code(f"{kind.function.__module__}.{kind.function.__name__}")
+            if kind.function is not None
+            else "`marvl_envs.reward.state.StateReward`"
+        )
+        rows.append([code(name), kind.reads, kind.description, computed])
+    return table(["score", "reads", "what it is", "computed by"], rows)
 
 
 def docstring_args(doc: str) -> dict[str, str]:
@@ -440,6 +443,7 @@ def fragments(srcdir: Path) -> dict[str, str]:
     pages = {
         "suites.md": suites_summary(reg, BACKENDS),
         "reward-modes.md": reward_modes(),
+        "score-kinds.md": score_kinds(),
         "make-options.md": make_options(),
         "reward-defaults.md": reward_defaults(reg),
         "registry-keys.md": registry_keys(BACKENDS),

@@ -121,13 +121,14 @@ def evaluate_reward(
     from marvl_envs.encoders import get_encoder, resolve_backbone
     from marvl_envs.env import check_image_size
     from marvl_envs.errors import MarvlError, unknown_choice
-    from marvl_envs.reward.modes import MODES, resolve_params
+    from marvl_envs.reward.modes import MODES, reference_mode, resolve_params
     from marvl_envs.training.evaluation.harness import evaluate_task, separability
     from marvl_envs.training.evaluation.report import summarise, summarise_failures, versions, write_json
 
     t0 = time.perf_counter()
     reg = catalog.registry()
-    modes = [m for m in dict.fromkeys(modes) if m != "dense"]  # dense is always scored, as the reference
+    reference = reference_mode().name  # the backend's own dense reward: always scored, as the reference
+    modes = [m for m in dict.fromkeys(modes) if not (m in MODES and MODES[m].backend_only)]
     for m in modes:
         if m not in MODES or not MODES[m].uses_vlm:
             raise unknown_choice("reward mode to evaluate", m, [k for k, v in MODES.items() if v.uses_vlm])
@@ -203,12 +204,12 @@ def evaluate_reward(
         "versions": versions(),
         "per_task": per_task,
         "separability": sep,
-        "summary": summarise(per_task, [*modes, "dense"]),
+        "summary": summarise(per_task, [*modes, reference]),
         "failures": failures.as_dict() if failures else None,
     }
     if failures:
         suites = {t: reg.tasks[t].suite for t in tasks}
-        result["failure_summary"] = summarise_failures(per_task, [*modes, "dense"], suites)
+        result["failure_summary"] = summarise_failures(per_task, [*modes, reference], suites)
     if figures:
         result["figures"] = _figures(result, out_dir)
     result["runtime_s"] = round(time.perf_counter() - t0, 1)
@@ -217,6 +218,7 @@ def evaluate_reward(
 
 
 def _figures(result: dict[str, Any], out_dir: Path) -> list[str]:
+    from marvl_envs.reward.modes import reference_mode
     from marvl_envs.training.evaluation import figures as F
 
     written = []
@@ -228,7 +230,7 @@ def _figures(result: dict[str, Any], out_dir: Path) -> list[str]:
         if "failures" in res:
             lines = res["failures"]["traces"][cam]
             written.append(F.failure_curves(task, cam, lines, result["backbone"], out_dir / f"failures-{task}.png"))
-    modes = [*result["modes"], "dense"]
+    modes = [*result["modes"], reference_mode().name]
     table: dict[str, dict[str, float]] = {}
     summary = result["summary"]
     rows = {t: g["seen"] for t, g in summary["tasks"].items() if "seen" in g}

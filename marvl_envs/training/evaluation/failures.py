@@ -68,7 +68,7 @@ import numpy as np
 import marvl_envs.training.evaluation.metrics as M
 from marvl_envs.errors import MarvlError, unknown_choice
 from marvl_envs.reward.gating import cts_gate
-from marvl_envs.reward.modes import MODES
+from marvl_envs.reward.modes import MODES, reference_mode
 from marvl_envs.reward.projection import cosine
 from marvl_envs.reward.stages import StageTracker
 from marvl_envs.specs import CameraSpec, TaskSpec
@@ -414,8 +414,9 @@ def dense_metrics(
     gates = dense_hover_gates(episodes)
     out["hover_gate_per_stage"] = {str(j): g for j, g in gates.items()}
     out["hover_gate"] = _max_or_nan(gates)
-    out["voc"] = camera_result["oracle"]["dense"]["spearman_time"]
-    out["random_fp"] = camera_result["random"]["dense"]["false_positive_rate"]
+    reference = reference_mode().name
+    out["voc"] = camera_result["oracle"][reference]["spearman_time"]
+    out["random_fp"] = camera_result["random"][reference]["false_positive_rate"]
     return out
 
 
@@ -478,7 +479,7 @@ def score_camera(reward: CameraReward, encoder: Any, task: TaskSpec, modes: Sequ
     out: dict[str, Any] = {"held_out": camera_result["held_out"], "modes": {}}
     for m in modes:
         out["modes"][m] = mode_metrics(reward, m, task, curves[m], episodes, camera_result)
-    out["modes"]["dense"] = dense_metrics(episodes, kinds, camera_result)
+    out["modes"][reference_mode().name] = dense_metrics(episodes, kinds, camera_result)
     multi = reward.embeddings.get(True) or stage_embeddings(encoder, task, reward.camera, True)
     params = reward.params
     out["stages"] = stage_detection(multi.goals, episodes, reward.camera.name, params.stage_threshold, params.patience)

@@ -8,6 +8,7 @@ from typing import Any
 import numpy as np
 
 from marvl_envs.plotting import subplots
+from marvl_envs.reward.modes import reference_mode
 
 
 def _scaled(values: list[float]) -> np.ndarray:
@@ -120,13 +121,14 @@ KIND_STYLES = {  # colour and line style per rollout kind
 def failure_curves(task: str, camera: str, trace: dict[str, Any], backbone: str, path: Path) -> Path:
     """One page per task: a panel per mode (and the dense reward), one line per rollout kind (first seed)."""
     lines = trace["lines"]
-    modes = [*next(iter(lines.values()))["modes"], "dense"]
+    reference = reference_mode().name  # the backend's dense reward, scored beside the modes
+    modes = [*next(iter(lines.values()))["modes"], reference]
     cols = min(3, len(modes))
     rows = -(-len(modes) // cols)
     fig, axes = subplots(rows, cols, figsize=(4.2 * cols, 2.9 * rows), squeeze=False)
     for ax, mode in zip(axes.flat, modes, strict=False):
         for label, line in lines.items():
-            y = line["dense"] if mode == "dense" else line["modes"][mode]
+            y = line["dense"] if mode == reference else line["modes"][mode]
             if y is None:
                 continue
             colour, style = KIND_STYLES[line["kind"]]
@@ -134,7 +136,7 @@ def failure_curves(task: str, camera: str, trace: dict[str, Any], backbone: str,
             ax.plot(np.arange(1, len(y) + 1), y, color=colour, ls=style, alpha=shade, lw=1.2, label=label)
         if trace["first_success"] is not None:
             ax.axvline(trace["first_success"], color="k", ls=":", lw=0.8)
-        ax.set_title(mode if mode != "dense" else "dense reward (reference)", fontsize=9)
+        ax.set_title(mode if mode != reference else f"{reference} reward (reference)", fontsize=9)
         ax.set_xlabel("step", fontsize=8)
         ax.tick_params(labelsize=7)
     for ax in list(axes.flat)[len(modes) :]:

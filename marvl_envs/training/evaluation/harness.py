@@ -10,7 +10,7 @@ import numpy as np
 
 import marvl_envs.training.evaluation.metrics as M
 from marvl_envs import catalog
-from marvl_envs.reward.modes import MODES, RewardParams
+from marvl_envs.reward.modes import MODES, RewardParams, reference_mode
 from marvl_envs.specs import CameraSpec, TaskSpec
 from marvl_envs.training.evaluation.failures import FailureConfig, episode_records, failure_rollouts, score_camera
 from marvl_envs.training.evaluation.rollouts import CameraReward, Curve, Episode, run_episode, switch_camera
@@ -204,7 +204,8 @@ def _camera_metrics(
         "switch": {"cycle": cycle, "every": switch_every, "modes": {}},
     }
     curves_of: dict[str, list[np.ndarray]] = {m: [cv.r_vlm for cv in fixed[m]] for m in modes}
-    curves_of["dense"] = [ep.dense for ep in oracle]
+    reference = reference_mode().name  # the backend's own dense reward, scored as a mode beside the others
+    curves_of[reference] = [ep.dense for ep in oracle]
     for m, curves in curves_of.items():
         out["oracle"][m] = _aggregate(
             [_oracle_metrics(r, ep) for r, ep in zip(curves, oracle, strict=True)], ORACLE_METRICS
@@ -214,12 +215,12 @@ def _camera_metrics(
 
     # random policy: gated modes by their gated stage reward, the others by r_vlm scaled to the oracle's range
     masks = [M.no_progress_mask(ep.dense, ep.success) for ep in random_eps]
-    for m in [*modes, "dense"]:
+    for m in [*modes, reference]:
         oracle_vals = np.concatenate(curves_of[m]) if curves_of[m] else np.zeros(1)
         low, high = float(oracle_vals.min()), float(oracle_vals.max())
         values, above, advances = [], [], 0
         for ep in random_eps:
-            if m == "dense":
+            if m == reference:
                 values.append(M.range_normalise(ep.dense, low, high))
                 continue
             cv = reward.curve(m, ep.sequence(cam))
@@ -230,12 +231,12 @@ def _camera_metrics(
         mask = np.concatenate(masks) if masks else np.zeros(0, bool)
         entry: dict[str, Any] = {
             "false_positive_rate": M.false_positive_rate(np.concatenate(values), mask) if values else math.nan,
-            "normalisation": "r_stage (gated)" if m != "dense" and MODES[m].gated else "oracle-range",
+            "normalisation": "r_stage (gated)" if m != reference and MODES[m].gated else "oracle-range",
             "oracle_range": [low, high],
             "no_progress_steps": int(mask.sum()),
             "steps": int(mask.size),
         }
-        if m != "dense":
+        if m != reference:
             entry["above_theta_rate"] = M.false_positive_rate(np.concatenate(above).astype(float), mask)
             entry["episodes_with_stage_advance"] = advances
         out["random"][m] = entry

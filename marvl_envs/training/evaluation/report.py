@@ -11,6 +11,7 @@ from typing import Any
 
 import numpy as np
 
+from marvl_envs.reward.modes import reference_mode
 from marvl_envs.training.evaluation.metrics import nanmean
 
 # (section of a camera's result, metric) pairs that the summary averages
@@ -87,7 +88,7 @@ def summary_table(result: dict[str, Any], metric: str = "spearman_time") -> str:
     if metric not in keys:
         raise ValueError(f"unknown metric {metric!r}; expected one of {', '.join(keys)}")
     summary = result["summary"]
-    modes = [*result["modes"], "dense"]
+    modes = [*result["modes"], reference_mode().name]
     held = result.get("held_out_cameras") or []
     seen = [c for c in result["cameras"] if c not in held] or result["cameras"]
     header = f"| task ({', '.join(seen)}) | " + " | ".join(modes) + " |"
@@ -235,7 +236,7 @@ def failure_table(result: dict[str, Any], metric: str, group: str = "seen") -> s
     if metric not in MODE_METRICS:
         raise ValueError(f"unknown failure metric {metric!r}; expected one of {', '.join(MODE_METRICS)}")
     summary = result["failure_summary"]
-    modes = [*result["modes"], "dense"]
+    modes = [*result["modes"], reference_mode().name]
     lines = ["| task | " + " | ".join(modes) + " |", "|" + "---|" * (len(modes) + 1)]
     for task, groups in summary["tasks"].items():
         cells = [_mark(metric, groups[group][m][metric]) if group in groups else "–" for m in modes]
