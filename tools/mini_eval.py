@@ -64,12 +64,15 @@ def rollout(adapter: Any, task: Any, seed: int, cameras: list[Any]) -> dict[str,
     return None
 
 
-def collect(task_name: str, cameras: list[str], seeds: list[int], goal_seed: int, cache: Path | None) -> dict:
-    """Rollouts + goal frames for one task (cached as 64 px frames when ``cache`` is set)."""
+def collect(
+    task_name: str, cameras: list[str], seeds: list[int], goal_seed: int, cache: Path | None, px: int = 96
+) -> dict:
+    """Rollouts + goal frames for one task (cached as ``px`` frames when ``cache`` is set: at least the tower's
+    input size, 96 for mini v3, since a smaller cached frame would be upsampled)."""
     from marvl_envs.encoders.resize import resize_to_uint8
     from marvl_envs.env import make_adapter
 
-    key = hashlib.sha256(json.dumps([task_name, cameras, seeds, goal_seed]).encode()).hexdigest()[:12]
+    key = hashlib.sha256(json.dumps([task_name, cameras, seeds, goal_seed, px]).encode()).hexdigest()[:12]
     path = cache / f"{task_name}-{key}.npz" if cache else None
     if path is not None and path.exists():
         with np.load(path, allow_pickle=True) as z:
@@ -79,7 +82,7 @@ def collect(task_name: str, cameras: list[str], seeds: list[int], goal_seed: int
     suite = reg.suites[task.suite]
     specs = [reg.camera(task_name, c) for c in cameras]
     adapter = make_adapter(task, specs[0], suite.image_size, suite.render_quality, "flat")
-    shrink = (lambda a: resize_to_uint8(a, 64)) if cache else (lambda a: a)
+    shrink = (lambda a: resize_to_uint8(a, px)) if cache else (lambda a: a)
     try:
         goals = None
         for s in range(goal_seed, goal_seed + 5):
@@ -177,7 +180,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--goal-seed", type=int, default=0)
     p.add_argument("--threshold", type=float, default=None, help="stage threshold (default: the backbone's best)")
     p.add_argument("--cache", default=os.path.expanduser("~/.cache/marvl_envs/mini-eval"),
-                   help="folder for 64 px rollout frames ('' = none; needed for non-mini backbones)")  # fmt: skip
+                   help="folder for cached rollout frames ('' = none; needed for non-mini backbones)")  # fmt: skip
+    p.add_argument("--cache-px", type=int, default=96, help="side of the cached frames (>= the tower's input)")
     p.add_argument("--json", default=None, help="also write the numbers here")
     a = p.parse_args(argv)
     warnings.filterwarnings("ignore", message="Constant")
@@ -194,7 +198,7 @@ def main(argv: list[str] | None = None) -> None:
     held_cams = {t: declared(t, a.held_out_cameras, False) for t in a.tasks}
     t0 = time.perf_counter()
     cache = Path(a.cache) if a.cache else None
-    data = {t: collect(t, [*train_cams[t], *held_cams[t]], a.seeds, a.goal_seed, cache) for t in a.tasks}
+    data = {t: collect(t, [*train_cams[t], *held_cams[t]], a.seeds, a.goal_seed, cache, a.cache_px) for t in a.tasks}
     print(f"rollouts ready in {time.perf_counter() - t0:.0f} s")
     results = {t: evaluate(enc, t, data[t], [*train_cams[t], *held_cams[t]], a.threshold or 0.95) for t in a.tasks}
 
