@@ -1,11 +1,17 @@
 """Stage goal images: shipped (fixed), user-supplied, or rendered for the current episode.
 
-Layout of the shipped set (``goals/`` in the source tree, ``marvl_envs/goals/`` in the wheel)::
+Layout of the shipped set (``goals/`` in the source tree, ``marvl_envs/data/goals/`` in the wheel)::
 
-    goals/<task>/<camera>/start.png, stage-0.png, stage-1.png, ..., manifest.json
+    goals/<task>/<camera>/frames.webp, manifest.json
 
+``frames.webp`` is one lossless WebP holding the set's frames stacked top to bottom: the start frame, then
+stage 0, stage 1, ... (each ``image_shape``, so the file is ``(1 + stages) * H`` pixels tall). One file per set
+is ~2.7x smaller than a PNG per frame (WebP's back references reach the frame above, which differs only where the
+robot and objects moved) and decodes faster; the pixels are the same.
 The manifest records the seed, backend version, camera pose, the step of every boundary and
-each image's sha256, so a stale or edited image is detected, never silently used.
+each frame's sha256 (of its decoded pixels, not of a file's bytes), so a stale or edited image is detected,
+never silently used. Sets written by marvl-envs 0.1.0 (``start.png``, ``stage-<i>.png``, a ``file`` per manifest
+entry; maybe in a user's cache or beside a registry file) still load.
 
 Goal frames come from the task's scripted oracle: roll it out, and capture the frame at the first
 step where each stage's ``until`` condition holds (checked in order). ``episode`` goals do the same
@@ -31,6 +37,7 @@ from marvl_envs.fileio import atomic_write
 from marvl_envs.specs import CameraSpec, TaskSpec
 
 MANIFEST = "manifest.json"
+FRAMES = "frames.webp"  # a set's frames, start first, stacked top to bottom
 # consecutive stage boundaries closer than this many steps would give near-identical goal images
 MIN_STAGE_GAP = 3
 
@@ -68,13 +75,44 @@ def read_png(path: Path, what: str) -> np.ndarray:
 
 def png_bytes(image: np.ndarray) -> bytes:
     """Lossless PNG, Pillow's ``optimize`` at zlib level 9: ~4% smaller than its defaults, the same pixels
-    (tools/optimize_goal_pngs.py re-encodes the shipped sets smaller still with oxipng)."""
+    (goal sets are stored with :func:`frames_bytes`; this is for single images, e.g. a user's goal)."""
     from PIL import Image
 
     buf = io.BytesIO()
     pixels = np.ascontiguousarray(image, dtype=np.uint8)
     Image.fromarray(pixels).save(buf, format="PNG", optimize=True, compress_level=9)
     return buf.getvalue()
+
+
+def frames_bytes(images: Sequence[np.ndarray]) -> bytes:
+    """A goal set's frames (all one shape), stacked top to bottom, as lossless WebP (:data:`FRAMES`).
+
+    Deterministic for a given Pillow/libwebp build; decoded again here, so a codec that changed one pixel would
+    raise instead of writing a goal set whose frames differ from what was rendered."""
+    from PIL import Image
+
+    shapes = {np.shape(i) for i in images}
+    if len(shapes) != 1:
+        raise GoalError(f"goal frames differ in shape: {sorted(shapes)}")
+    strip = np.ascontiguousarray(np.concatenate(images, axis=0), dtype=np.uint8)
+    buf = io.BytesIO()
+    Image.fromarray(strip).save(buf, format="WEBP", lossless=True, quality=100, method=5, exact=True)
+    data = buf.getvalue()
+    with Image.open(io.BytesIO(data)) as img:
+        if not np.array_equal(np.asarray(img.convert("RGB")), strip):
+            raise GoalError("this Pillow's WebP encoder is not lossless on goal frames")
+    return data
+
+
+def read_frames(path: Path, count: int, shape: Sequence[int], what: str) -> list[np.ndarray]:
+    """The ``count`` frames of ``shape`` (H, W, 3) stacked top to bottom in ``path`` (:func:`frames_bytes`)."""
+    strip = read_png(path, what)  # Pillow reads WebP as it reads PNG
+    height, width = int(shape[0]), int(shape[1])
+    if strip.shape != (count * height, width, 3):
+        raise GoalError(
+            f"{what}: {path} is {strip.shape[1]}x{strip.shape[0]} pixels, not {count} frames of {width}x{height}"
+        )
+    return [strip[i * height : (i + 1) * height] for i in range(count)]
 
 
 def cache_goals_dir() -> Path:
@@ -156,13 +194,23 @@ def load_fixed_goals(task: TaskSpec, camera: CameraSpec, root: Path | None = Non
                 f"registry declares {camera.pose_dict()}; {fix}"
             )
 
-    def shipped(entry: dict[str, Any], label: str) -> np.ndarray:
-        image = read_png(folder / entry["file"], f"{what}, {label}")
+    strip: list[np.ndarray] = []  # the set's frames, start first, when the manifest names a FRAMES file
+    if manifest is not None and "frames" in manifest:
+        count = 1 + len(manifest["stages"])
+        strip = read_frames(folder / manifest["frames"], count, manifest["image_shape"], f"{what}, goal frames")
+
+    def shipped(entry: dict[str, Any], index: int, label: str) -> np.ndarray:
+        assert manifest is not None
+        if strip:
+            path, image = folder / manifest["frames"], strip[index]
+        else:  # a set written before FRAMES: one PNG per frame
+            path = folder / entry["file"]
+            image = read_png(path, f"{what}, {label}")
         if image_sha256(image) != entry["sha256"]:
-            raise GoalError(f"{what}, {label}: {folder / entry['file']} does not match its manifest hash; {fix}")
+            raise GoalError(f"{what}, {label}: {path} does not match its manifest hash; {fix}")
         return image
 
-    start = shipped(manifest["start"], "start frame") if manifest else None
+    start = shipped(manifest["start"], 0, "start frame") if manifest else None
     stages, steps = [], []
     for i, stage in enumerate(task.stages):
         if stage.goal is not None:
@@ -171,7 +219,7 @@ def load_fixed_goals(task: TaskSpec, camera: CameraSpec, root: Path | None = Non
         else:
             assert manifest is not None
             entry = manifest["stages"][i]
-            stages.append(shipped(entry, f"stage {i} ({stage.text!r})"))
+            stages.append(shipped(entry, 1 + i, f"stage {i} ({stage.text!r})"))
             steps.append(int(entry["step"]))
     if start is None:  # every stage user-supplied: no shipped start frame, use the first goal's size
         start = np.zeros_like(stages[0])
@@ -218,11 +266,9 @@ def oracle_goal_frames(
 def write_goal_set(
     task: TaskSpec, camera: CameraSpec, frames: GoalFrames, seed: int, backend_version: str, root: Path
 ) -> Path:
-    """Write one (task, camera) goal set: PNGs first, manifest last (the manifest commits the set)."""
+    """Write one (task, camera) goal set: :data:`FRAMES` first, manifest last (the manifest commits the set)."""
     folder = root / task.name / camera.name
-    images = {"start.png": frames.start, **{f"stage-{i}.png": img for i, img in enumerate(frames.stages)}}
-    for name, image in images.items():
-        atomic_write(folder / name, png_bytes(image))
+    atomic_write(folder / FRAMES, frames_bytes([frames.start, *frames.stages]))
     manifest = {
         "task": task.name,
         "camera": camera.name,
@@ -230,13 +276,13 @@ def write_goal_set(
         "seed": seed,
         "backend": backend_version,
         "image_shape": list(frames.start.shape),
-        "start": {"file": "start.png", "step": 0, "sha256": image_sha256(frames.start)},
+        "frames": FRAMES,
+        "start": {"step": 0, "sha256": image_sha256(frames.start)},
         "stages": [
             {
                 "index": i,
                 "text": s.text,
                 "until": s.until.text,
-                "file": f"stage-{i}.png",
                 "step": frames.steps[i],
                 "sha256": image_sha256(frames.stages[i]),
             }

@@ -17,7 +17,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 REPO=$(pwd)
 PY="$REPO/.venv/bin/python"
-BUDGET_MB=${WHEEL_BUDGET_MB:-52}
+BUDGET_MB=${WHEEL_BUDGET_MB:-25}  # issue 34: goal sets as one lossless frames.webp each
 start=$SECONDS
 tmp=$(mktemp -d "${TMPDIR:-/tmp}/marvl-wheel.XXXXXX")
 [ "${KEEP:-0}" = 1 ] && echo "keeping $tmp" || trap 'rm -rf "$tmp"' EXIT
@@ -53,8 +53,10 @@ missing += [] if any(n.endswith(".dist-info/licenses/LICENSE") for n in names) e
 assert not missing, f"the wheel lacks {missing}"
 stray = [n for n in names if "__pycache__" in n or n.startswith(("tests/", "goals/", "registry/"))]
 assert not stray, f"the wheel carries {stray[:5]}"
-pngs = Counter(n.rsplit("/", 1)[-1].endswith(".png") for n in names if n.startswith("marvl_envs/data/goals/"))
-print(f"  goal images: {pngs[True]} PNGs, {pngs[False]} manifests")
+kinds = Counter(n.rsplit("/", 1)[-1] for n in names if n.startswith("marvl_envs/data/goals/"))
+print(f"  goal sets: {kinds['frames.webp']} frames.webp, {kinds['manifest.json']} manifests")
+others = sorted(set(kinds) - {"frames.webp", "manifest.json"})
+assert not others and kinds["frames.webp"] == kinds["manifest.json"], f"goal files other than a set's two: {others}"
 assert total <= budget * 1e6, f"the wheel is {total / 1e6:.1f} MB, over the {budget} MB budget"
 EOF
 

@@ -1,9 +1,14 @@
 """Shipped stage goal images: complete for every task x camera, hash-checked, reproducible from the oracles,
-and broken inputs (tampered, missing, stale, user-supplied paths) refused with an error that says what to do."""
+and broken inputs (tampered, missing, stale, user-supplied paths) refused with an error that says what to do.
+
+The shipped sets are one ``frames.webp`` each (see :mod:`marvl_envs.goals`); their manifests' sha256 of every
+frame's pixels are the ones the PNGs they replaced decoded to (the manifests' hashes did not change), so a frame
+that decodes to its manifest's hash is the pixel-for-pixel frame the encoders saw before."""
 
 from __future__ import annotations
 
 import dataclasses
+import io
 import itertools
 import json
 import os
@@ -21,7 +26,17 @@ import marvl_envs
 from marvl_envs import catalog
 from marvl_envs.cli import main
 from marvl_envs.goal_generation import generate
-from marvl_envs.goals import MANIFEST, GoalError, goals_dir, image_sha256, load_fixed_goals, png_bytes
+from marvl_envs.goals import (
+    FRAMES,
+    MANIFEST,
+    GoalError,
+    frames_bytes,
+    goals_dir,
+    image_sha256,
+    load_fixed_goals,
+    png_bytes,
+    read_frames,
+)
 
 REG = catalog.registry()
 TASKS = list(REG.tasks)
@@ -49,6 +64,22 @@ def copy_goal_set(tmp_path: Path, task: str = "drawer-open", camera: str = "corn
     return dest
 
 
+def shipped_frames(task: str = "drawer-open", camera: str = "corner2") -> list[np.ndarray]:
+    """start, stage 0, stage 1, ... of a shipped set."""
+    m = shipped_manifest(task, camera)
+    return read_frames(goals_dir() / task / camera / FRAMES, 1 + len(m["stages"]), m["image_shape"], "test")
+
+
+def write_pngs(folder: Path, task: str = "drawer-open", camera: str = "corner2") -> list[Path]:
+    """A shipped set's stage goals as PNG files in ``folder`` (a user's own goal images), stage-<i>.png."""
+    folder.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for i, image in enumerate(shipped_frames(task, camera)[1:]):
+        paths.append(folder / f"stage-{i}.png")
+        paths[-1].write_bytes(png_bytes(image))
+    return paths
+
+
 # --- completeness --------------------------------------------------------------------------------------------------
 
 
@@ -71,6 +102,10 @@ def test_every_task_and_camera_has_a_valid_goal_set(task):
         assert manifest["image_shape"] == list(shape), where
         steps = [s["step"] for s in manifest["stages"]]
         assert list(goals.steps) == steps and steps == sorted(steps) and steps[0] >= 1, where
+        # the decoded pixels are the ones the manifest hashed when the set was rendered (load_fixed_goals checks
+        # this too; asserted here so the test does not rest on the loader's own check)
+        hashes = [manifest["start"]["sha256"], *(s["sha256"] for s in manifest["stages"])]
+        assert [image_sha256(i) for i in [goals.start, *goals.stages]] == hashes, where
         previous = goals.start
         for i, image in enumerate([goals.start, *goals.stages]):
             assert image.dtype == np.uint8 and image.shape == shape, f"{where}: image {i} is {image.shape}"
@@ -87,6 +122,18 @@ def test_goal_folders_match_the_registry():
     assert shipped == declared
 
 
+def test_every_shipped_set_is_one_frames_file_and_its_manifest():
+    """The layout the wheel ships: ``frames.webp`` + ``manifest.json`` per set, no PNG per frame, nothing else."""
+    for manifest in goals_dir().glob(f"*/*/{MANIFEST}"):
+        m = json.loads(manifest.read_text())
+        assert m["frames"] == FRAMES and "file" not in m["start"], manifest
+        assert all("file" not in s for s in m["stages"]), manifest
+        assert sorted(p.name for p in manifest.parent.iterdir()) == [FRAMES, MANIFEST], manifest.parent
+        with Image.open(manifest.parent / FRAMES) as img:  # start + stages stacked top to bottom, lossless WebP
+            height, width = m["image_shape"][:2]
+            assert img.format == "WEBP" and img.size == (width, (1 + len(m["stages"])) * height), manifest
+
+
 # --- reproducibility ---------------------------------------------------------------------------------------------
 
 
@@ -96,8 +143,13 @@ def assert_same_goal_set(task: str, camera: str, root: Path) -> None:
     assert (new["seed"], new["camera_pose"]) == (old["seed"], old["camera_pose"]), where
     assert new["start"]["sha256"] == old["start"]["sha256"], f"{where}: start frame differs"
     assert [(s["step"], s["sha256"]) for s in new["stages"]] == [(s["step"], s["sha256"]) for s in old["stages"]], where
-    goals = load_fixed_goals(REG.tasks[task], REG.camera(task, camera), root=root)  # the PNGs match their hashes
+    goals = load_fixed_goals(REG.tasks[task], REG.camera(task, camera), root=root)  # the frames match their hashes
     assert [image_sha256(g) for g in goals.stages] == [s["sha256"] for s in old["stages"]]
+    assert new["frames"] == FRAMES and sorted(p.name for p in (root / task / camera).iterdir()) == [FRAMES, MANIFEST]
+    # deterministic: encoding the same frames again gives the file's bytes (so one Pillow build regenerates the
+    # shipped files byte for byte; another may write other bytes of the same pixels, which the hashes check)
+    again = frames_bytes([goals.start, *goals.stages])
+    assert (root / task / camera / FRAMES).read_bytes() == again, f"{task}/{camera}: frames.webp not reproducible"
 
 
 def test_cli_goals_regenerates_one_set_identically(tmp_path, capsys):
@@ -126,39 +178,96 @@ def drawer():
 
 def test_tampered_image_is_refused(tmp_path):
     folder = copy_goal_set(tmp_path)
-    original = np.asarray(Image.open(folder / "stage-0.png").convert("RGB"))
-    noise = np.random.default_rng(0).integers(0, 256, original.shape, dtype=np.uint8)
-    (folder / "stage-0.png").write_bytes(png_bytes(noise))
+    start, stage0, stage1 = shipped_frames()
+    noise = np.random.default_rng(0).integers(0, 256, stage0.shape, dtype=np.uint8)
+    (folder / FRAMES).write_bytes(frames_bytes([start, noise, stage1]))
     task, camera = drawer()
     with pytest.raises(GoalError) as exc:
         load_fixed_goals(task, camera, root=tmp_path)
     message = str(exc.value)
-    assert str(folder / "stage-0.png") in message and "manifest hash" in message
+    assert str(folder / FRAMES) in message and "manifest hash" in message
     assert "stage 0" in message and "marvl goals drawer-open --camera corner2" in message
     # one flipped pixel is enough
-    one = original.copy()
+    one = stage0.copy()
     one[0, 0, 0] ^= 1
-    (folder / "stage-0.png").write_bytes(png_bytes(one))
+    (folder / FRAMES).write_bytes(frames_bytes([start, one, stage1]))
     with pytest.raises(GoalError, match="manifest hash"):
         load_fixed_goals(task, camera, root=tmp_path)
-    # the start frame is checked too, and an identical image re-encoded is still accepted
-    (folder / "stage-0.png").write_bytes(png_bytes(original))
-    (folder / "start.png").write_bytes(png_bytes(noise))
+    # the start frame is checked too
+    (folder / FRAMES).write_bytes(frames_bytes([noise, stage0, stage1]))
     with pytest.raises(GoalError, match=r"start frame.*manifest hash"):
         load_fixed_goals(task, camera, root=tmp_path)
+    # the same frames encoded otherwise (other bytes, a PNG strip even) are accepted: the hash is of the pixels
+    buf = io.BytesIO()
+    Image.fromarray(np.concatenate([start, stage0, stage1])).save(buf, format="PNG")
+    (folder / FRAMES).write_bytes(buf.getvalue())
+    goals = load_fixed_goals(task, camera, root=tmp_path)
+    np.testing.assert_array_equal(goals.stages[1], stage1)
 
 
-def test_unreadable_and_missing_images_are_refused(tmp_path):
+def test_unreadable_missing_and_misshapen_frames_are_refused(tmp_path):
     folder = copy_goal_set(tmp_path)
     task, camera = drawer()
-    (folder / "stage-1.png").write_bytes(b"not a png")
+    start, stage0, _ = shipped_frames()
+    (folder / FRAMES).write_bytes(frames_bytes([start, stage0]))  # a frame short
+    with pytest.raises(GoalError, match="not 3 frames of 224x224") as exc:
+        load_fixed_goals(task, camera, root=tmp_path)
+    assert str(folder / FRAMES) in str(exc.value)
+    (folder / FRAMES).write_bytes(b"not a webp")
     with pytest.raises(GoalError, match="cannot be read as an image") as exc:
         load_fixed_goals(task, camera, root=tmp_path)
-    assert str(folder / "stage-1.png") in str(exc.value)
-    (folder / "stage-1.png").unlink()
+    assert str(folder / FRAMES) in str(exc.value)
+    (folder / FRAMES).unlink()
     with pytest.raises(GoalError, match="does not exist") as exc:
         load_fixed_goals(task, camera, root=tmp_path)
-    assert str(folder / "stage-1.png") in str(exc.value)
+    assert str(folder / FRAMES) in str(exc.value)
+
+
+def write_png_per_frame_set(root: Path, task: str = "drawer-open", camera: str = "corner2") -> Path:
+    """The shipped set as marvl-envs 0.1.0 wrote it: start.png, stage-<i>.png, a ``file`` per manifest entry."""
+    folder = root / task / camera
+    folder.mkdir(parents=True)
+    m = shipped_manifest(task, camera)
+    del m["frames"]
+    for name, entry, image in zip(
+        ["start.png", *(f"stage-{i}.png" for i in range(len(m["stages"])))],
+        [m["start"], *m["stages"]],
+        shipped_frames(task, camera),
+        strict=True,
+    ):
+        entry["file"] = name
+        (folder / name).write_bytes(png_bytes(image))
+    (folder / MANIFEST).write_text(json.dumps(m, indent=2) + "\n")
+    return folder
+
+
+def test_a_goal_set_of_one_png_per_frame_still_loads(tmp_path):
+    """Sets an earlier version wrote (a user's cache, a folder beside a registry file) keep working."""
+    folder = write_png_per_frame_set(tmp_path)
+    task, camera = drawer()
+    old, new = load_fixed_goals(task, camera, root=tmp_path), load_fixed_goals(task, camera)
+    for a, b in zip([old.start, *old.stages], [new.start, *new.stages], strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert old.steps == new.steps
+    (folder / "stage-1.png").write_bytes(png_bytes(np.zeros_like(old.stages[1])))
+    with pytest.raises(GoalError, match="manifest hash") as exc:
+        load_fixed_goals(task, camera, root=tmp_path)
+    assert str(folder / "stage-1.png") in str(exc.value) and "stage 1" in str(exc.value)
+    (folder / "stage-1.png").unlink()
+    with pytest.raises(GoalError, match="does not exist"):
+        load_fixed_goals(task, camera, root=tmp_path)
+
+
+def test_frames_bytes_is_lossless_and_deterministic():
+    rng = np.random.default_rng(0)
+    frames = [rng.integers(0, 256, (24, 32, 3), dtype=np.uint8) for _ in range(3)]
+    frames[2][:12] = frames[1][:12]  # repeats, as between consecutive goal frames
+    data = frames_bytes(frames)
+    assert data == frames_bytes(frames) and data[:4] == b"RIFF" and data[8:12] == b"WEBP"
+    with Image.open(io.BytesIO(data)) as img:
+        np.testing.assert_array_equal(np.asarray(img.convert("RGB")), np.concatenate(frames))
+    with pytest.raises(GoalError, match="differ in shape"):
+        frames_bytes([frames[0], frames[1][:10]])
 
 
 def test_missing_or_broken_manifest_names_the_command(tmp_path):
@@ -225,7 +334,8 @@ def register_user_goal_task(tmp_path: Path, goals: list[str]) -> str:
 
 
 def test_user_goal_images_are_used(tmp_path):
-    folder = copy_goal_set(tmp_path / "mine")
+    folder = tmp_path / "mine" / "drawer-open" / "corner2"
+    write_pngs(folder)
     name = register_user_goal_task(tmp_path, ["mine/drawer-open/corner2/stage-0.png", str(folder / "stage-1.png")])
     env = gym.make(f"MARVL-{name}-v0", backbone=TINY)
     try:
@@ -240,7 +350,8 @@ def test_user_goal_images_are_used(tmp_path):
 
 
 def test_missing_user_goal_image_is_refused_at_register_time(tmp_path):
-    folder = copy_goal_set(tmp_path)
+    folder = tmp_path / "drawer-open" / "corner2"
+    write_pngs(folder)
     with pytest.raises(marvl_envs.RegistryError) as exc:
         register_user_goal_task(tmp_path, ["missing.png", str(folder / "stage-1.png")])
     message = str(exc.value)
@@ -249,7 +360,8 @@ def test_missing_user_goal_image_is_refused_at_register_time(tmp_path):
 
 
 def test_missing_user_goal_image_names_path_task_and_stage(tmp_path):
-    folder = copy_goal_set(tmp_path)
+    folder = tmp_path / "drawer-open" / "corner2"
+    write_pngs(folder)
     (tmp_path / "missing.png").write_bytes((folder / "stage-0.png").read_bytes())
     name = register_user_goal_task(tmp_path, ["missing.png", str(folder / "stage-1.png")])
     (tmp_path / "missing.png").unlink()  # deleted after registering: the env still names it
@@ -276,8 +388,9 @@ def test_cli_render_writes_a_contact_sheet(tmp_path, capsys):
 def test_cli_render_with_a_tampered_goals_folder_fails_cleanly(tmp_path, capsys):
     for cam in REG.task_cameras("drawer-open"):
         copy_goal_set(tmp_path, camera=cam)
-    (tmp_path / "drawer-open" / "corner2" / "stage-1.png").write_bytes(png_bytes(np.zeros((224, 224, 3), np.uint8)))
+    start, stage0, stage1 = shipped_frames()
+    (tmp_path / "drawer-open" / "corner2" / FRAMES).write_bytes(frames_bytes([start, stage0, np.zeros_like(stage1)]))
     assert main(["render", "drawer-open", "--out", str(tmp_path / "x.png"), "--goals", str(tmp_path)]) == 2
     err = capsys.readouterr().err
-    assert "manifest hash" in err and "stage-1.png" in err
+    assert "manifest hash" in err and "stage 1" in err and FRAMES in err
     assert not (tmp_path / "x.png").exists()

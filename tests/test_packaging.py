@@ -1,6 +1,7 @@
-"""What the wheel carries: goal images that decode to the pixels their manifests hash (the lossless re-encoding of
-tools/optimize_goal_pngs.py changes no pixel, so no embedding), one version source, py.typed, project files that
-agree with it. scripts/check_wheel.sh builds and installs the real wheel."""
+"""What the wheel carries: goal sets (one lossless frames.webp each) that decode to the pixels their manifests hash
+(those hashes are the ones the PNG per frame they replaced decoded to: the change of storage changed no pixel, so
+no embedding and no calibration key), one version source, py.typed, project files that agree with it.
+scripts/check_wheel.sh builds and installs the real wheel."""
 
 from __future__ import annotations
 
@@ -17,7 +18,7 @@ import pytest
 from PIL import Image
 
 import marvl_envs
-from marvl_envs.goals import MANIFEST, goals_dir, image_sha256, png_bytes, read_png
+from marvl_envs.goals import FRAMES, MANIFEST, goals_dir, image_sha256, png_bytes, read_frames
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -30,16 +31,16 @@ else:  # pragma: no cover
 def test_every_shipped_goal_image_decodes_to_its_manifest_hash():
     manifests = sorted(goals_dir().glob(f"*/*/{MANIFEST}"))
     assert len(manifests) > 300
-    named = set()
     for manifest in manifests:
         m = json.loads(manifest.read_text())
-        for entry in [m["start"], *m["stages"]]:
-            path = manifest.parent / entry["file"]
-            named.add(path)
-            pixels = read_png(path, str(path))
+        path = manifest.parent / m["frames"]
+        entries = [m["start"], *m["stages"]]
+        for entry, pixels in zip(entries, read_frames(path, len(entries), m["image_shape"], str(path)), strict=True):
             assert list(pixels.shape) == m["image_shape"], path
             assert image_sha256(pixels) == entry["sha256"], f"{path}: decoded pixels differ from the manifest's"
-    assert set(goals_dir().glob("*/*/*.png")) == named, "a goal PNG no manifest names (it would ship for nothing)"
+    files = {p for p in goals_dir().glob("*/*/*") if p.is_file()}
+    named = {m.parent / n for m in manifests for n in (MANIFEST, FRAMES)}
+    assert files == named, f"goal files no manifest names (they would ship for nothing): {sorted(files - named)[:3]}"
 
 
 def test_png_bytes_is_lossless():

@@ -24,7 +24,19 @@ from marvl_envs.registry import load_file
 from marvl_envs.reward.modes import resolve_params
 
 TINY = "tiny-random"
-SHIPPED = goals.goals_dir() / "drawer-open" / "corner2"
+
+
+def shipped_stage(i: int) -> np.ndarray:
+    reg = catalog.registry()
+    return load_fixed_goals(reg.tasks["drawer-open"], reg.camera("drawer-open", "corner2")).stages[i]
+
+
+def shipped_pngs(folder: Path) -> list[Path]:
+    """The shipped drawer-open/corner2 stage goals as PNG files (a user's own goal images)."""
+    paths = [folder / f"stage-{i}.png" for i in range(2)]
+    for i, path in enumerate(paths):
+        path.write_bytes(png_bytes(shipped_stage(i)))
+    return paths
 
 
 def task_toml(name: str, *, goals: tuple[str, str] | None = None, extra: str = "") -> str:
@@ -48,15 +60,16 @@ def write(path: Path, text: str) -> Path:
 # --- bug 5: user goal images of differing sizes ------------------------------------------------------------------
 @pytest.mark.usefixtures("torch_first")
 def test_user_goal_images_of_differing_sizes_make_and_are_encoded_like_frames(tmp_path: Path) -> None:
-    small = Image.fromarray(read_png(SHIPPED / "stage-1.png", "test")).resize((160, 120), Image.BILINEAR)
+    stage0, stage1 = shipped_pngs(tmp_path)
+    small = Image.fromarray(read_png(stage1, "test")).resize((160, 120), Image.BILINEAR)
     small.save(tmp_path / "small.png")
     name = unique_name("rr")
-    registry = write(tmp_path / "user.toml", task_toml(name, goals=(str(SHIPPED / "stage-0.png"), "small.png")))
+    registry = write(tmp_path / "user.toml", task_toml(name, goals=(str(stage0), "small.png")))
     marvl_envs.register_file(registry)
     env = gym.make(f"MARVL-{name}-v0", backbone=TINY)  # was numpy's "all input arrays must have the same shape"
     try:
         model = env.unwrapped.reward_model
-        images = [read_png(SHIPPED / "stage-0.png", "test"), read_png(tmp_path / "small.png", "test")]
+        images = [read_png(stage0, "test"), read_png(tmp_path / "small.png", "test")]
         assert [i.shape for i in images] == [(224, 224, 3), (120, 160, 3)]
         one_by_one = np.concatenate([model.encoder.encode_images(i[None]) for i in images])
         np.testing.assert_array_equal(model.pipeline.emb.goals, one_by_one)
@@ -99,7 +112,8 @@ def test_a_cached_goal_set_for_one_camera_leaves_the_others_on_the_wheels(
     frames = GoalFrames(black, (black, black), (5, 10), 2)
     write_goal_set(task, corner2, frames, 0, "test", goals.cache_goals_dir())
     assert not load_fixed_goals(task, corner2).stages[0].any()  # the regenerated set
-    shipped = read_png(wheel / "drawer-open" / "corner3" / "stage-0.png", "test")
+    shipped = load_fixed_goals(task, corner3, root=wheel).stages[0]
+    assert shipped.any()
     np.testing.assert_array_equal(load_fixed_goals(task, corner3).stages[0], shipped)  # was GoalError
     assert goals.goals_root_for(task, "corner3") == wheel
     assert goals.goals_root_for(task, "corner2") == goals.cache_goals_dir()
@@ -112,7 +126,7 @@ def test_a_half_written_cached_set_does_not_hide_the_wheels(monkeypatch: pytest.
     monkeypatch.setenv("MARVL_CACHE", str(tmp_path / "cache"))
     partial = goals.cache_goals_dir() / "drawer-open" / "corner2"
     partial.mkdir(parents=True)
-    (partial / "start.png").write_bytes(png_bytes(np.zeros((8, 8, 3), np.uint8)))  # PNGs first, manifest last
+    (partial / goals.FRAMES).write_bytes(goals.frames_bytes([np.zeros((8, 8, 3), np.uint8)]))  # manifest last
     assert goals.goals_root_for(task, "corner2") == wheel
 
 
@@ -161,11 +175,15 @@ def test_valid_by_backbone_specs_register(tmp_path: Path) -> None:
     assert set(catalog.registry().tasks[name].reward_by_backbone) == {s.strip('"') for s in specs}
 
 
-@pytest.mark.parametrize("content", [b"not a png", (SHIPPED / "stage-0.png").read_bytes()[:200]], ids=["text", "cut"])
+NOISE_PNG = png_bytes(np.random.default_rng(0).integers(0, 256, (64, 64, 3), dtype=np.uint8))
+
+
+@pytest.mark.parametrize("content", [b"not a png", NOISE_PNG[:200]], ids=["text", "cut"])
 def test_a_goal_file_that_is_no_image_is_refused_at_register_time(tmp_path: Path, content: bytes) -> None:
     (tmp_path / "goal.png").write_bytes(content)
+    _, stage1 = shipped_pngs(tmp_path)
     name = unique_name("rr")
-    path = write(tmp_path / "x.toml", task_toml(name, goals=("goal.png", str(SHIPPED / "stage-1.png"))))
+    path = write(tmp_path / "x.toml", task_toml(name, goals=("goal.png", str(stage1))))
     assert_rejected(path, f"tasks.{name}.stages[0].goal", str(tmp_path / "goal.png"), "not a readable image")
 
 

@@ -4,7 +4,8 @@ At ``builder-inited`` (before Sphinx reads a page) it writes Markdown fragments 
 (git-ignored), which the hand-written pages ``{include}``:
 
 - ``suites.md``: one row per suite (backend, extra, tasks, cameras, ids), from ``catalog.registry()``
-- ``suites/<suite>.md``: each camera with its start frame, and every task with its stages and ids
+- ``suites/<suite>.md``: each camera with its start frame (``suites/cameras/*.png``), and every task with its
+  stages and ids
 - ``reward-modes.md``: ``marvl_envs.reward.modes.MODES``, every field and each mode's description
 - ``score-kinds.md``: ``marvl_envs.reward.modes.SCORE_KINDS``, the scores a mode chooses from
 - ``make-options.md``: ``marvl_envs.env.make_options()`` with ``MarvlEnv``'s docstring and defaults
@@ -108,6 +109,24 @@ def camera_pose(cam: Any) -> str:
     return ", ".join(f"{k}={list(v) if isinstance(v, tuple) else v}" for k, v in pose.items())
 
 
+def start_frame_png(reg: Any, task: str, camera: str, out_dir: Path) -> Path | None:
+    """The start frame of ``task``'s shipped goal set for ``camera``, written as a PNG into ``out_dir`` (the goal
+    sets store their frames in one WebP strip; a page shows one frame). None, with a warning, if it cannot be read."""
+    from marvl_envs.goals import GoalError, load_fixed_goals, png_bytes
+
+    try:
+        start = load_fixed_goals(reg.tasks[task], reg.camera(task, camera)).start
+    except GoalError as exc:
+        logger.warning(f"marvl_docgen: no start frame for {task} from {camera!r}: {exc}")
+        return None
+    path = out_dir / f"{task}-{camera}.png"
+    data = png_bytes(start)
+    if not path.is_file() or path.read_bytes() != data:  # unchanged: left alone, so the build stays incremental
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_bytes(data)
+    return path
+
+
 def suite_page(reg: Any, backends: Any, name: str, fragment: Path) -> str:
     from marvl_envs import catalog
 
@@ -139,19 +158,18 @@ def suite_page(reg: Any, backends: Any, name: str, fragment: Path) -> str:
         ),
         f"\n## Cameras\n\nEach camera is an id per task, `MARVL-<task>-<camera>-v0`; the default camera also serves "
         f"`MARVL-<task>-v0`. The pictures are the start frames of `{showcase}`'s shipped goal images "
-        f"(`goals/{showcase}/<camera>/start.png`).\n",
+        f"(the first frame of `goals/{showcase}/<camera>/frames.webp`).\n",
     ]
     rows = []
     for cam_name, cam in reg.cameras.get(name, {}).items():
         if cam_name not in reg.task_cameras(showcase):
             picture = "(not declared for this task)"
         else:
-            png = REPO / "goals" / showcase / cam_name / "start.png"
-            if png.is_file():
+            png = start_frame_png(reg, showcase, cam_name, fragment.parent / "cameras")
+            if png is not None:
                 rel = os.path.relpath(png, fragment.parent)
                 picture = f"![{showcase} from {cam_name}]({rel}){{width=180px}}"
             else:
-                logger.warning(f"marvl_docgen: no start frame {png} for the {name} suite's camera {cam_name!r}")
                 picture = "-"
         label = code(cam_name) + (" (default)" if cam_name == suite.default_camera else "")
         rows.append([label, cam.kind, code(camera_pose(cam)), picture])
