@@ -280,15 +280,14 @@ def _image_side(text: str) -> int | str:
     return int(text)
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="marvl", description=__doc__)
-    sub = parser.add_subparsers(dest="command", required=True)
-
+def _add_list_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("list", help="list tasks (or every env id with --ids)")
     p.add_argument("--ids", action="store_true", help="print every registered env id")
     p.add_argument("--suite", help="only tasks of this suite (metaworld, panda, fetch, kitchen, ...)")
     p.set_defaults(func=cmd_list)
 
+
+def _add_goals_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("goals", help="roll out scripted oracles and write stage goal images")
     p.add_argument("target", help="env id, task name, or 'all'")
     p.add_argument("--camera", nargs="+", help="only these cameras (default: every declared camera)")
@@ -303,6 +302,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="a user registry file whose tasks to generate (repeatable)")  # fmt: skip
     p.set_defaults(func=cmd_goals)
 
+
+def _add_render_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("render", help="contact sheet PNG of a task's start frame and stage goals per camera")
     p.add_argument("target", help="env id or task name")
     p.add_argument("--out", help="output PNG (default <task>-goals.png)")
@@ -310,6 +311,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--registry", type=Path, action="append", metavar="FILE", help="a user registry file (repeatable)")
     p.set_defaults(func=cmd_render)
 
+
+def _add_calibrate_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("calibrate", help="run random actions and write the CTS threshold file")
     p.add_argument("env_id")
     p.add_argument("--steps", type=int, default=None, help="calibration steps (default: the registry's, 10000)")
@@ -325,6 +328,8 @@ def build_parser() -> argparse.ArgumentParser:
     )  # fmt: skip
     p.set_defaults(func=cmd_calibrate)
 
+
+def _add_demo_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("demo", help="roll out an env's oracle and write what its cameras see and the reward")
     p.add_argument("env_id", nargs="?", default="MARVL-drawer-open-v0")
     p.add_argument("--backbone", default="mini", help="encoder spec (default: mini, which works offline)")
@@ -333,6 +338,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=cmd_demo)
 
+
+def _add_evaluate_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("evaluate", help="run a trained SB3 policy on every camera variant of its task")
     p.add_argument("model", type=Path, help="SB3 model .zip (SAC, TD3 or PPO)")
     p.add_argument("env_id", help="the id it was trained on (its task's cameras are evaluated)")
@@ -348,6 +355,8 @@ def build_parser() -> argparse.ArgumentParser:
     )  # fmt: skip
     p.set_defaults(func=cmd_evaluate)
 
+
+def _add_eval_reward_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("eval-reward", help="reward fidelity of every reward mode for a backbone (JSON + figures)")
     p.add_argument("--backbone", default="mini")
     p.add_argument("--tasks", nargs="+", default=["paper"], help="task names, or 'paper' for the paper's 8")
@@ -380,6 +389,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, default=Path("marvl-eval"))
     p.set_defaults(func=cmd_eval_reward)
 
+
+def _add_train_backbone_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("train-backbone", help="train `mini` weights (collect + train; fresh, or continued with --init)")
     p.add_argument("--out", type=Path, default=Path("marvl-mini"), help="output folder for the weights")
     p.add_argument("--quick", action="store_true", help="a small run (minutes) for tests")
@@ -400,6 +411,8 @@ def build_parser() -> argparse.ArgumentParser:
     )  # fmt: skip
     p.set_defaults(func=cmd_train_backbone)
 
+
+def _add_collect_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("collect", help="render the multi-view data set for scene-view fine-tuning (images + manifest)")
     p.add_argument("--out", type=Path, required=True, help="output folder (written whole or not at all)")
     p.add_argument("--images", type=int, default=500, help="total images; scenes = images // views (default 500)")
@@ -410,6 +423,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--overwrite", action="store_true", help="replace an existing data set at --out")
     p.set_defaults(func=cmd_collect)
 
+
+def _add_finetune_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("finetune", help="scene-view decomposition fine-tune of a backbone's image tower")
     p.add_argument("--data", type=Path, help="multi-view data set from `marvl collect`")
     p.add_argument("--out", type=Path, required=True, help="run folder (an interrupted run there is resumed)")
@@ -427,6 +442,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--report", action="store_true", help="write t-SNE, similarity and reconstruction figures")
     p.add_argument("--report-data", type=Path, help="data set for the report (default: the training data)")
     p.set_defaults(func=cmd_finetune)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="marvl", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+    # the order of these calls is the order `marvl --help` lists the commands in
+    _add_list_parser(sub)
+    _add_goals_parser(sub)
+    _add_render_parser(sub)
+    _add_calibrate_parser(sub)
+    _add_demo_parser(sub)
+    _add_evaluate_parser(sub)
+    _add_eval_reward_parser(sub)
+    _add_train_backbone_parser(sub)
+    _add_collect_parser(sub)
+    _add_finetune_parser(sub)
     return parser
 
 
