@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -114,107 +115,182 @@ def evaluate_reward(
 
     Returns the dict written to ``out_dir/eval.json``.
     """
-    from tqdm.auto import tqdm
-
-    from marvl_envs import catalog
-    from marvl_envs.backends import SimOptions, backend
     from marvl_envs.encoders import get_encoder, resolve_backbone
-    from marvl_envs.env import check_image_size
-    from marvl_envs.errors import MarvlError, unknown_choice
-    from marvl_envs.reward.modes import MODES, reference_mode, resolve_params
-    from marvl_envs.training.evaluation.harness import evaluate_task, separability
-    from marvl_envs.training.evaluation.report import summarise, summarise_failures, versions, write_json
+    from marvl_envs.training.evaluation.report import summarise_failures, write_json
 
     t0 = time.perf_counter()
-    reg = catalog.registry()
-    reference = reference_mode().name  # the backend's own dense reward: always scored, as the reference
-    modes = [m for m in dict.fromkeys(modes) if not (m in MODES and MODES[m].backend_only)]
-    for m in modes:
-        if m not in MODES or not MODES[m].uses_vlm:
-            raise unknown_choice("reward mode to evaluate", m, [k for k, v in MODES.items() if v.uses_vlm])
-    for t in tasks:
-        if t not in reg.tasks:
-            raise unknown_choice("task", t, reg.tasks)
-    if not tasks or not seeds:
-        raise MarvlError("evaluate_reward needs at least one task and one seed")
-    check_image_size(image_size)  # before the encoder loads
-    for t in tasks:  # every task's options too: a refusal after the first tasks ran would lose their work
-        sim_backend = backend(reg.suites[reg.tasks[t].suite].backend)
-        sim_backend.check_options(SimOptions(pybullet_renderer=pybullet_renderer))
-        sim_backend.check_render_quality(render_quality)
+    modes = _modes_to_score(modes)
+    _check_request(tasks, seeds, image_size, render_quality, pybullet_renderer)
     kinds = tuple(dict.fromkeys(failure_kinds))
     failures = FailureConfig(kinds, tuple(noise_sigmas), hover_steps) if kinds else None
-    if any(calibration_seed <= s < calibration_seed + calibration_steps for s in seeds):
-        raise MarvlError(f"calibration seeds from {calibration_seed} overlap the evaluated seeds {list(seeds)}")
+    _check_calibration_seeds(calibration_seed, calibration_steps, seeds)
     spec = resolve_backbone(backbone)
-    encoder = get_encoder(spec, device=device)
+    encoder = get_encoder(spec, device=device)  # loaded only once every argument has been checked
     held = list(held_out_cameras) if held_out_cameras is not None else _backbone_held_out(encoder)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-
-    per_task: dict[str, Any] = {}
-    task_cameras = {t: _cameras_for(t, cameras, held) for t in tasks}
-    with tqdm(total=len(tasks), desc=f"eval-reward {spec}", unit="task", disable=not progress) as outer:
-        for task in tasks:
-            params = resolve_params(
-                *reg.reward_layers(task, getattr(encoder, "reward_key", spec)), {"calibration_steps": calibration_steps}
-            )
-            with tqdm(desc=task, unit="step", leave=False, disable=not progress) as bar:
-                per_task[task] = evaluate_task(
-                    task,
-                    task_cameras[task],
-                    held,
-                    seeds,
-                    encoder,
-                    modes,
-                    params,
-                    calibration_seed,
-                    random_steps,
-                    switch_every,
-                    list(switch_cameras) if switch_cameras else list(reg.task_cameras(task)),
-                    bar.update,
-                    calibration_episode_steps,
-                    image_size,
-                    render_quality,
-                    pybullet_renderer,
-                    failures,
-                )
-            outer.update()
-    all_cameras = list(dict.fromkeys(c for cams in task_cameras.values() for c in cams))
-    sep = {c: separability(encoder, tasks, c) for c in all_cameras}
-    result: dict[str, Any] = {
-        "backbone": spec,
-        "encoder": repr(encoder),
-        "weights_sha256": (getattr(encoder, "config", None) or {}).get("weights_sha256"),
-        "tasks": list(tasks),
-        "cameras": all_cameras,
-        "task_cameras": task_cameras,
-        "held_out_cameras": held,
-        "seeds": list(seeds),
-        "modes": modes,
-        "calibration_steps": calibration_steps,
-        "calibration_seed": calibration_seed,
-        "calibration_episode_steps": calibration_episode_steps,
-        "random_steps": random_steps,
-        "image_size": image_size,
-        "render_quality": render_quality,
-        "pybullet_renderer": pybullet_renderer,
-        "switch_every": switch_every,
-        "definitions": _definitions(),
-        "versions": versions(),
-        "per_task": per_task,
-        "separability": sep,
-        "summary": summarise(per_task, [*modes, reference]),
-        "failures": failures.as_dict() if failures else None,
-    }
+    run = _Run(
+        tasks, {t: _cameras_for(t, cameras, held) for t in tasks}, held, seeds, modes, calibration_steps,
+        calibration_seed, calibration_episode_steps, random_steps, switch_every, switch_cameras, image_size,
+        render_quality, pybullet_renderer, failures,
+    )  # fmt: skip
+    result = _report(run, spec, encoder, _score_tasks(run, spec, encoder, progress))
     if failures:
-        suites = {t: reg.tasks[t].suite for t in tasks}
-        result["failure_summary"] = summarise_failures(per_task, [*modes, reference], suites)
+        suites = {t: catalog.registry().tasks[t].suite for t in tasks}
+        result["failure_summary"] = summarise_failures(result["per_task"], run.scored_modes, suites)
     if figures:
         result["figures"] = _figures(result, out_dir)
     result["runtime_s"] = round(time.perf_counter() - t0, 1)
     write_json(result, out_dir / "eval.json")
     return result
+
+
+def _modes_to_score(modes: Sequence[str]) -> list[str]:
+    """``modes`` without repeats or backend-only modes (the reference is scored anyway); refuses non-VLM ones."""
+    from marvl_envs.errors import unknown_choice
+    from marvl_envs.reward.modes import MODES
+
+    modes = [m for m in dict.fromkeys(modes) if not (m in MODES and MODES[m].backend_only)]
+    for m in modes:
+        if m not in MODES or not MODES[m].uses_vlm:
+            raise unknown_choice("reward mode to evaluate", m, [k for k, v in MODES.items() if v.uses_vlm])
+    return modes
+
+
+def _check_request(
+    tasks: Sequence[str],
+    seeds: Sequence[int],
+    image_size: int | str | None,
+    render_quality: str | None,
+    pybullet_renderer: str | None,
+) -> None:
+    """Refuse unknown tasks and options a task's backend lacks before the encoder loads."""
+    from marvl_envs.backends import SimOptions, backend
+    from marvl_envs.env import check_image_size
+    from marvl_envs.errors import MarvlError, unknown_choice
+
+    reg = catalog.registry()
+    for t in tasks:
+        if t not in reg.tasks:
+            raise unknown_choice("task", t, reg.tasks)
+    if not tasks or not seeds:
+        raise MarvlError("evaluate_reward needs at least one task and one seed")
+    check_image_size(image_size)
+    for t in tasks:  # every task's options too: a refusal after the first tasks ran would lose their work
+        sim_backend = backend(reg.suites[reg.tasks[t].suite].backend)
+        sim_backend.check_options(SimOptions(pybullet_renderer=pybullet_renderer))
+        sim_backend.check_render_quality(render_quality)
+
+
+def _check_calibration_seeds(calibration_seed: int, calibration_steps: int, seeds: Sequence[int]) -> None:
+    from marvl_envs.errors import MarvlError
+
+    # calibration starts at most one seeded episode per step: these are every seed it can draw
+    if any(calibration_seed <= s < calibration_seed + calibration_steps for s in seeds):
+        raise MarvlError(f"calibration seeds from {calibration_seed} overlap the evaluated seeds {list(seeds)}")
+
+
+@dataclass(frozen=True)
+class _Run:
+    """One evaluation's checked settings, shared by the scoring and the report."""
+
+    tasks: Sequence[str]
+    task_cameras: dict[str, list[str]]
+    held_out: list[str]
+    seeds: Sequence[int]
+    modes: list[str]
+    calibration_steps: int
+    calibration_seed: int
+    calibration_episode_steps: int | None
+    random_steps: int
+    switch_every: int
+    switch_cameras: Sequence[str] | None
+    image_size: int | str | None
+    render_quality: str | None
+    pybullet_renderer: str | None
+    failures: FailureConfig | None
+
+    @property
+    def scored_modes(self) -> list[str]:
+        """The modes asked for, then the reference every one is compared with."""
+        from marvl_envs.reward.modes import reference_mode
+
+        return [*self.modes, reference_mode().name]
+
+
+def _score_tasks(run: _Run, spec: str, encoder: Any, progress: bool) -> dict[str, Any]:
+    """Each task's rollouts and metrics, from :func:`~marvl_envs.training.evaluation.harness.evaluate_task`."""
+    from tqdm.auto import tqdm
+
+    from marvl_envs.reward.modes import resolve_params
+    from marvl_envs.training.evaluation.harness import evaluate_task
+
+    reg = catalog.registry()
+    per_task: dict[str, Any] = {}
+    with tqdm(total=len(run.tasks), desc=f"eval-reward {spec}", unit="task", disable=not progress) as outer:
+        for task in run.tasks:
+            # the reward parameters the env would use with this encoder (its calibration key included)
+            params = resolve_params(
+                *reg.reward_layers(task, getattr(encoder, "reward_key", spec)),
+                {"calibration_steps": run.calibration_steps},
+            )
+            switch_cycle = list(run.switch_cameras) if run.switch_cameras else list(reg.task_cameras(task))
+            with tqdm(desc=task, unit="step", leave=False, disable=not progress) as bar:
+                per_task[task] = evaluate_task(
+                    task,
+                    run.task_cameras[task],
+                    run.held_out,
+                    run.seeds,
+                    encoder,
+                    run.modes,
+                    params,
+                    run.calibration_seed,
+                    run.random_steps,
+                    run.switch_every,
+                    switch_cycle,
+                    bar.update,
+                    run.calibration_episode_steps,
+                    run.image_size,
+                    run.render_quality,
+                    run.pybullet_renderer,
+                    run.failures,
+                )
+            outer.update()
+    return per_task
+
+
+def _report(run: _Run, spec: str, encoder: Any, per_task: dict[str, Any]) -> dict[str, Any]:
+    """The eval.json dict (its keys in the order written): settings, per-task results, separability, summary."""
+    from marvl_envs.training.evaluation.harness import separability
+    from marvl_envs.training.evaluation.report import summarise, versions
+
+    all_cameras = list(dict.fromkeys(c for cams in run.task_cameras.values() for c in cams))
+    sep = {c: separability(encoder, run.tasks, c) for c in all_cameras}
+    return {
+        "backbone": spec,
+        "encoder": repr(encoder),
+        "weights_sha256": (getattr(encoder, "config", None) or {}).get("weights_sha256"),
+        "tasks": list(run.tasks),
+        "cameras": all_cameras,
+        "task_cameras": run.task_cameras,
+        "held_out_cameras": run.held_out,
+        "seeds": list(run.seeds),
+        "modes": run.modes,
+        "calibration_steps": run.calibration_steps,
+        "calibration_seed": run.calibration_seed,
+        "calibration_episode_steps": run.calibration_episode_steps,
+        "random_steps": run.random_steps,
+        "image_size": run.image_size,
+        "render_quality": run.render_quality,
+        "pybullet_renderer": run.pybullet_renderer,
+        "switch_every": run.switch_every,
+        "definitions": _definitions(),
+        "versions": versions(),
+        "per_task": per_task,
+        "separability": sep,
+        "summary": summarise(per_task, run.scored_modes),
+        "failures": run.failures.as_dict() if run.failures else None,
+    }
 
 
 def _figures(result: dict[str, Any], out_dir: Path) -> list[str]:
