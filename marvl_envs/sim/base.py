@@ -14,7 +14,8 @@ from typing import Any
 import numpy as np
 from gymnasium import spaces
 
-from marvl_envs.backends import SimOptions
+from marvl_envs.backends import SimOptions, backend
+from marvl_envs.errors import unknown_choice
 from marvl_envs.specs import CameraSpec, SuiteSpec, TaskSpec
 
 
@@ -38,8 +39,8 @@ class SimAdapter(ABC):
     ) -> SimAdapter:
         """The adapter for the make options (the backend table's ``build`` has checked they apply).
 
-        Every adapter a backend-table entry names overrides this (stand-ins such as the render workers'
-        ``RemoteSim`` are built by their owners instead)."""
+        :class:`BackendAdapter`, the base of every adapter a backend-table entry names, implements this
+        (stand-ins such as the render workers' ``RemoteSim`` are built by their owners instead)."""
         raise NotImplementedError(f"{cls.__name__} is not built from make options")
 
     @abstractmethod
@@ -90,6 +91,45 @@ class SimAdapter(ABC):
         pass
 
 
+class BackendAdapter(SimAdapter):
+    """What every adapter a backend-table entry names shares: it is built from the make options
+    ``Backend.check_options`` has already checked (``options``; constructed directly, the defaults) by its
+    :meth:`_open`, its dense reward is the one its ``step`` put in the info, and its version string names the
+    entry's distributions."""
+
+    def __init__(
+        self,
+        task: TaskSpec,
+        suite: SuiteSpec,
+        camera: CameraSpec,
+        image_size: tuple[int, int],
+        options: SimOptions | None = None,
+    ) -> None:
+        super().__init__(task, suite, camera, image_size)
+        self.options = options or SimOptions()
+        self._open()
+
+    @abstractmethod
+    def _open(self) -> None:
+        """Build the backend env and set the interface's attributes (spaces, episode limits, signal names) from
+        ``task``, ``suite`` and ``options``; the constructor's work."""
+
+    @classmethod
+    def build(
+        cls, task: TaskSpec, suite: SuiteSpec, camera: CameraSpec, image_size: tuple[int, int], options: SimOptions
+    ) -> SimAdapter:
+        return cls(task, suite, camera, image_size, options)
+
+    def dense_reward(self, info: dict[str, Any]) -> float:
+        return float(info.get("dense_reward", 0.0))
+
+    def backend_version(self) -> str:
+        """``"<distribution> <version>, ..."`` for the backend's ``distributions`` (what data sets record)."""
+        from importlib.metadata import version
+
+        return ", ".join(f"{name} {version(name)}" for name in backend(self.suite.backend).distributions)
+
+
 OBSERVATION_FORMS = ("flat", "dict")  # the ``observation`` make option of goal-conditioned backends
 
 
@@ -99,9 +139,12 @@ def goal_observation_space(backend_space: Any, form: str) -> spaces.Space:
     if form == "flat":
         dim = backend_space["observation"].shape[0] + backend_space["desired_goal"].shape[0]
         return spaces.Box(-np.inf, np.inf, shape=(dim,), dtype=np.float32)
-    return spaces.Dict(
-        {k: spaces.Box(-np.inf, np.inf, shape=s.shape, dtype=np.float32) for k, s in backend_space.items()}
-    )
+    if form == "dict":
+        return spaces.Dict(
+            {k: spaces.Box(-np.inf, np.inf, shape=s.shape, dtype=np.float32) for k, s in backend_space.items()}
+        )
+    # Backend.check_options refuses it first; this is for an adapter constructed directly
+    raise unknown_choice("observation form", form, OBSERVATION_FORMS)
 
 
 def format_goal_observation(obs: dict[str, np.ndarray], form: str) -> Any:

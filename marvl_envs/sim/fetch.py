@@ -29,14 +29,11 @@ from collections.abc import Callable
 from typing import Any
 
 import numpy as np
-from gymnasium import spaces
 
-from marvl_envs.backends import FETCH_GYM_IDS, FETCH_SIGNALS, SimOptions
-from marvl_envs.errors import unknown_choice
-from marvl_envs.sim.base import OBSERVATION_FORMS, SimAdapter, format_goal_observation, goal_observation_space
+from marvl_envs.backends import FETCH_GYM_IDS, FETCH_SIGNALS
 from marvl_envs.sim.fetch_oracles import fetch_signals, make_fetch_oracle
-from marvl_envs.sim.mujoco_frames import MujocoFrames, check_display, exact_state, restore_exact_state
-from marvl_envs.specs import CameraSpec, SuiteSpec, TaskSpec
+from marvl_envs.sim.goal_conditioned import GoalConditionedAdapter
+from marvl_envs.sim.mujoco_frames import MujocoAdapter, exact_state, restore_exact_state
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # headless; before gymnasium_robotics first imports mujoco
 
@@ -57,51 +54,17 @@ def _make_backend(gym_id: str) -> Any:
     return gym.make(gym_id).unwrapped
 
 
-class FetchAdapter(SimAdapter):
-    @classmethod
-    def build(
-        cls, task: TaskSpec, suite: SuiteSpec, camera: CameraSpec, image_size: tuple[int, int], options: SimOptions
-    ) -> FetchAdapter:
-        return cls(task, suite, camera, image_size, options.render_quality, options.observation)
-
-    def __init__(
-        self,
-        task: TaskSpec,
-        suite: SuiteSpec,
-        camera: CameraSpec,
-        image_size: tuple[int, int],
-        render_quality: str = "fast",
-        observation: str = "flat",
-    ) -> None:
-        super().__init__(task, suite, camera, image_size)
-        check_display()
-        by_gym_id = {gym_id: name for name, gym_id in FETCH_GYM_IDS.items()}
-        if task.backend_task not in by_gym_id:
-            raise unknown_choice("Fetch task", task.backend_task, by_gym_id, "check backend_task")
-        if observation not in OBSERVATION_FORMS:
-            raise unknown_choice("observation form", observation, OBSERVATION_FORMS)
-        import gymnasium as gym
-
-        self.fetch_task = by_gym_id[task.backend_task]
-        self.env: Any = _make_backend(task.backend_task)
-        self.max_episode_steps = int(gym.spec(task.backend_task).max_episode_steps or 50)
-        self.max_rollout_steps = 4 * self.max_episode_steps  # the unwrapped env has no time limit
-        self.observation = observation
-        self.observation_space = goal_observation_space(self.env.observation_space, observation)
-        self.action_space = spaces.Box(-1.0, 1.0, shape=self.env.action_space.shape, dtype=np.float32)
+class FetchAdapter(GoalConditionedAdapter, MujocoAdapter):
+    def _open(self) -> None:
+        super()._open()  # MujocoAdapter: the display, render_quality
+        self.fetch_task = self._task_name(FETCH_GYM_IDS, "Fetch task")
+        self.env = _make_backend(self.task.backend_task)
+        self._init_goal_env()
         self.signal_names = FETCH_SIGNALS
-        self.render_quality = render_quality
-        self.frames = MujocoFrames(self.env.model, self.env.data, image_size, render_quality, self.env.fullpath)
+        self._init_frames(self.env.model, self.env.data, self.env.fullpath)
         self._target_site = mujoco.mj_name2id(self.env.model, mujoco.mjtObj.mjOBJ_SITE, "target0")
-        self._obs: dict[str, np.ndarray] = {}
-        self._init_obs: dict[str, np.ndarray] = {}
-        self._info: dict[str, Any] = {}
-        self._steps = 0
 
     # --- episode -------------------------------------------------------------------------------------------------
-    def _format(self, obs: dict[str, np.ndarray]) -> Any:
-        return format_goal_observation(obs, self.observation)
-
     def _place_target(self) -> None:
         """Put the goal marker (site ``target0``) on the goal, as the backend's ``_render_callback`` does, but
         without its ``mj_forward``: that would change the next step's warm start (see ``mujoco_frames.KINEMATICS``)."""
@@ -114,31 +77,7 @@ class FetchAdapter(SimAdapter):
         # every reset starts from mj_resetData, so ``fresh`` needs nothing more
         obs, _ = self.env.reset(seed=None if seed is None else int(seed))
         self._place_target()
-        self._obs, self._init_obs = obs, {k: np.array(v) for k, v in obs.items()}
-        self._info = {"is_success": bool(self.env._is_success(obs["achieved_goal"], obs["desired_goal"]))}
-        self._steps = 0
-        return self._format(obs), dict(self._info)
-
-    def step(self, action: np.ndarray) -> tuple[Any, dict[str, Any]]:
-        obs, _, _, _, info = self.env.step(np.asarray(action, dtype=np.float32))
-        self._obs = obs
-        self._info = {"is_success": bool(info.get("is_success", False)), "dense_reward": self._dense(obs)}
-        self._steps += 1
-        return self._format(obs), self._info
-
-    def _dense(self, obs: dict[str, np.ndarray]) -> float:
-        # the backend's own dense reward (FetchPushDense-v4 etc.): minus the goal distance
-        saved, self.env.reward_type = self.env.reward_type, "dense"
-        try:
-            return float(self.env.compute_reward(obs["achieved_goal"], obs["desired_goal"], {}))
-        finally:
-            self.env.reward_type = saved
-
-    def is_success(self, info: dict[str, Any]) -> bool:
-        return bool(info.get("is_success", False))
-
-    def dense_reward(self, info: dict[str, Any]) -> float:
-        return float(info.get("dense_reward", 0.0))
+        return self._start_episode(obs, self.env._is_success(obs["achieved_goal"], obs["desired_goal"]))
 
     def make_oracle(self) -> Callable[[], np.ndarray]:
         oracle = make_fetch_oracle(self.fetch_task)
@@ -146,10 +85,6 @@ class FetchAdapter(SimAdapter):
 
     def signals(self) -> dict[str, float]:
         return fetch_signals(self.fetch_task, self._obs, self._init_obs, self._steps)
-
-    # --- rendering -----------------------------------------------------------------------------------------------
-    def render(self, camera: CameraSpec | None = None) -> np.ndarray:
-        return self.frames.render(camera or self.camera)
 
     # --- state ---------------------------------------------------------------------------------------------------
     def get_state(self) -> dict[str, Any]:
@@ -170,15 +105,3 @@ class FetchAdapter(SimAdapter):
         self._obs = {k: v.copy() for k, v in state["obs"].items()}
         self._init_obs = {k: v.copy() for k, v in state["init_obs"].items()}
         self._info, self._steps = dict(state["info"]), state["steps"]
-
-    def backend_version(self) -> str:
-        from importlib.metadata import version
-
-        return f"gymnasium-robotics {version('gymnasium-robotics')}, mujoco {mujoco.__version__}"
-
-    def close_renderer(self) -> None:
-        self.frames.close()
-
-    def close(self) -> None:
-        self.close_renderer()
-        self.env.close()

@@ -31,11 +31,10 @@ from typing import Any
 import numpy as np
 from gymnasium import spaces
 
-from marvl_envs.backends import KITCHEN_SIGNALS, KITCHEN_SUBTASKS, SimOptions, kitchen_signal_name
+from marvl_envs.backends import KITCHEN_SIGNALS, KITCHEN_SUBTASKS, kitchen_signal_name
 from marvl_envs.errors import MarvlError, unknown_choice
-from marvl_envs.sim.base import OBSERVATION_FORMS, SimAdapter
-from marvl_envs.sim.mujoco_frames import MujocoFrames, check_display, exact_state, restore_exact_state
-from marvl_envs.specs import CameraSpec, SuiteSpec, TaskSpec
+from marvl_envs.sim.base import OBSERVATION_FORMS
+from marvl_envs.sim.mujoco_frames import MujocoAdapter, exact_state, restore_exact_state
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # headless; before gymnasium_robotics first imports mujoco
 
@@ -78,45 +77,29 @@ def parse_backend_task(name: str) -> tuple[str, ...]:
     return parts
 
 
-class KitchenAdapter(SimAdapter):
-    @classmethod
-    def build(
-        cls, task: TaskSpec, suite: SuiteSpec, camera: CameraSpec, image_size: tuple[int, int], options: SimOptions
-    ) -> KitchenAdapter:
-        return cls(task, suite, camera, image_size, options.render_quality, options.observation)
-
-    def __init__(
-        self,
-        task: TaskSpec,
-        suite: SuiteSpec,
-        camera: CameraSpec,
-        image_size: tuple[int, int],
-        render_quality: str = "fast",
-        observation: str = "flat",
-    ) -> None:
-        super().__init__(task, suite, camera, image_size)
-        check_display()
-        if observation not in OBSERVATION_FORMS:
-            raise unknown_choice("observation form", observation, OBSERVATION_FORMS)
-        self.subtasks = parse_backend_task(task.backend_task)
-        self.observation = observation
-        self.env: Any = KitchenEnv(tasks_to_complete=list(self.subtasks), terminate_on_tasks_completed=False)
+class KitchenAdapter(MujocoAdapter):
+    def _open(self) -> None:
+        super()._open()  # MujocoAdapter: the display, render_quality
+        self.subtasks = parse_backend_task(self.task.backend_task)
+        self.observation = observation = self.options.observation
+        self.env = KitchenEnv(tasks_to_complete=list(self.subtasks), terminate_on_tasks_completed=False)
         self.model, self.data = self.env.model, self.env.data
-        self.max_episode_steps = int(suite.max_episode_steps or 280)
+        self.max_episode_steps = int(self.suite.max_episode_steps or 280)
         self.max_rollout_steps = 2 * self.max_episode_steps  # the unwrapped env has no time limit
         obs_dim = self.env.observation_space["observation"].shape[0]
         goal_dim = sum(len(OBS_ELEMENT_GOALS[s]) for s in self.subtasks)
         if observation == "flat":
             self.observation_space = spaces.Box(-np.inf, np.inf, shape=(obs_dim,), dtype=np.float32)
-        else:
+        elif observation == "dict":
             box = lambda n: spaces.Box(-np.inf, np.inf, shape=(n,), dtype=np.float32)  # noqa: E731
             self.observation_space = spaces.Dict(
                 {"observation": box(obs_dim), "achieved_goal": box(goal_dim), "desired_goal": box(goal_dim)}
             )
+        else:  # Backend.check_options refuses it first; this is for an adapter constructed directly
+            raise unknown_choice("observation form", observation, OBSERVATION_FORMS)
         self.action_space = spaces.Box(-1.0, 1.0, shape=self.env.action_space.shape, dtype=np.float32)
         self.signal_names = KITCHEN_SIGNALS
-        self.render_quality = render_quality
-        self.frames = MujocoFrames(self.model, self.data, image_size, render_quality, self.env.robot_env.fullpath)
+        self._init_frames(self.model, self.data, self.env.robot_env.fullpath)
         self._site_ids = {
             s: mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_SITE, PART_SITES[s][0]) for s in PART_SITES
         }
@@ -171,9 +154,6 @@ class KitchenAdapter(SimAdapter):
     def is_success(self, info: dict[str, Any]) -> bool:
         return self._tasks_done() == len(self.subtasks)
 
-    def dense_reward(self, info: dict[str, Any]) -> float:
-        return float(info.get("dense_reward", 0.0))
-
     def signals(self) -> dict[str, float]:
         tcp = self.data.site_xpos[self._ee]
         out = {
@@ -195,10 +175,7 @@ class KitchenAdapter(SimAdapter):
     def make_oracle(self) -> Callable[[], np.ndarray]:
         return GoalSetOracle(self, self.subtasks)
 
-    # --- rendering and state ---------------------------------------------------------------------------------------
-    def render(self, camera: CameraSpec | None = None) -> np.ndarray:
-        return self.frames.render(camera or self.camera)
-
+    # --- state ---------------------------------------------------------------------------------------------------
     def get_state(self) -> dict[str, Any]:
         robot = self.env.robot_env
         return {
@@ -222,15 +199,6 @@ class KitchenAdapter(SimAdapter):
         self.env.episode_task_completions[:] = list(state["episode_task_completions"])
         self._obs, self._info = dict(state["obs"]), dict(state["info"])
         self._done, self._steps = set(state["done"]), state["steps"]
-
-    def backend_version(self) -> str:
-        from importlib.metadata import version
-
-        return f"gymnasium-robotics {version('gymnasium-robotics')}, mujoco {mujoco.__version__}"
-
-    def close(self) -> None:
-        self.frames.close()
-        self.env.close()
 
 
 class GoalSetOracle:

@@ -26,19 +26,17 @@ from typing import Any
 import numpy as np
 from gymnasium import spaces
 
-from marvl_envs.backends import SimOptions, backend
+from marvl_envs.backends import backend
 from marvl_envs.errors import unknown_choice
-from marvl_envs.sim.base import SimAdapter
 from marvl_envs.sim.metaworld_signals import METAWORLD_SIGNALS, metaworld_signals
 from marvl_envs.sim.mujoco_frames import (  # noqa: F401  (RENDER_SETTINGS, free_camera: re-exported for tests)
     RENDER_SETTINGS,
-    MujocoFrames,
-    check_display,
+    MujocoAdapter,
     exact_state,
     free_camera,
     restore_exact_state,
 )
-from marvl_envs.specs import GOAL_OBSERVATIONS, CameraSpec, SuiteSpec, TaskSpec
+from marvl_envs.specs import GOAL_OBSERVATIONS
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # headless; before metaworld first imports mujoco
 
@@ -60,32 +58,14 @@ def metaworld_task_names() -> list[str]:
     return sorted(ALL_V3_ENVIRONMENTS)
 
 
-class MetaWorldAdapter(SimAdapter):
-    @classmethod
-    def build(
-        cls, task: TaskSpec, suite: SuiteSpec, camera: CameraSpec, image_size: tuple[int, int], options: SimOptions
-    ) -> MetaWorldAdapter:
+class MetaWorldAdapter(MujocoAdapter):
+    def _open(self) -> None:
+        super()._open()  # MujocoAdapter: the display, render_quality
         # unset: the backend table's default (its first goal observation), the one MarvlEnv's layout follows
-        goal = options.goal_observation or backend("metaworld").goal_observations[0]
-        return cls(task, suite, camera, image_size, options.render_quality, goal)
-
-    def __init__(
-        self,
-        task: TaskSpec,
-        suite: SuiteSpec,
-        camera: CameraSpec,
-        image_size: tuple[int, int],
-        render_quality: str = "fast",
-        goal_observation: str = "hidden",
-    ) -> None:
-        super().__init__(task, suite, camera, image_size)
-        check_display()
-        if goal_observation not in GOAL_OBSERVATIONS:
-            raise unknown_choice("goal_observation", goal_observation, GOAL_OBSERVATIONS)
-        self.goal_observation = goal_observation
-        if task.backend_task not in ALL_V3_ENVIRONMENTS:
-            raise unknown_choice("Meta-World task", task.backend_task, ALL_V3_ENVIRONMENTS, "check backend_task")
-        self.env: Any = ALL_V3_ENVIRONMENTS[task.backend_task]()
+        self.goal_observation = self.options.goal_observation or backend("metaworld").goal_observations[0]
+        if self.goal_observation not in GOAL_OBSERVATIONS:  # refused by Backend.check_options unless made directly
+            raise unknown_choice("goal_observation", self.goal_observation, GOAL_OBSERVATIONS)
+        self.env = ALL_V3_ENVIRONMENTS[self.task.backend_task]()  # the registry has checked the task name
         # Unfreeze per-reset task variation and make it follow env.seed() (Meta-World's own recipe for MT1).
         self.env._freeze_rand_vec = False
         self.env._set_task_called = True
@@ -102,8 +82,7 @@ class MetaWorldAdapter(SimAdapter):
         self.observation_space = spaces.Box(-np.inf, np.inf, shape=(dim,), dtype=np.float32)
         self.action_space = spaces.Box(-1.0, 1.0, shape=self.env.action_space.shape, dtype=np.float32)
         self.signal_names = METAWORLD_SIGNALS
-        self.render_quality = render_quality
-        self.frames = MujocoFrames(self.env.model, self.env.data, image_size, render_quality, self.env.model_name)
+        self._init_frames(self.env.model, self.env.data, self.env.model_name)
         self._obs = np.zeros(dim)
         self._init_obs = np.zeros(dim)
         self._info: dict[str, Any] = {}
@@ -165,9 +144,6 @@ class MetaWorldAdapter(SimAdapter):
     def is_success(self, info: dict[str, Any]) -> bool:
         return bool(info.get("success", 0.0) > 0.5)
 
-    def dense_reward(self, info: dict[str, Any]) -> float:
-        return float(info.get("dense_reward", 0.0))
-
     def make_oracle(self) -> Callable[[], np.ndarray]:
         from metaworld.policies import ENV_POLICY_MAP  # Meta-World's scripted expert for every v3 task
 
@@ -178,10 +154,6 @@ class MetaWorldAdapter(SimAdapter):
 
     def signals(self) -> dict[str, float]:
         return metaworld_signals(self.env, self._obs, self._info, self._init_obs, self._steps)
-
-    # --- rendering -----------------------------------------------------------------------------------------------
-    def render(self, camera: CameraSpec | None = None) -> np.ndarray:
-        return self.frames.render(camera or self.camera)
 
     # --- state ---------------------------------------------------------------------------------------------------
     def get_state(self) -> dict[str, Any]:
@@ -208,15 +180,3 @@ class MetaWorldAdapter(SimAdapter):
         restore_exact_state(env.model, env.data, state["physics"])
         self._obs, self._init_obs = state["obs"].copy(), state["init_obs"].copy()
         self._info, self._steps = dict(state["info"]), state["steps"]
-
-    def backend_version(self) -> str:
-        from importlib.metadata import version
-
-        return f"metaworld {version('metaworld')}, mujoco {mujoco.__version__}"
-
-    def close_renderer(self) -> None:
-        self.frames.close()
-
-    def close(self) -> None:
-        self.close_renderer()
-        self.env.close()

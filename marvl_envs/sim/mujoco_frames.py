@@ -1,4 +1,5 @@
-"""Headless MuJoCo frames for every MuJoCo backend (Meta-World, Gymnasium-Robotics): one renderer path.
+"""Headless MuJoCo frames for every MuJoCo backend (Meta-World, Gymnasium-Robotics): one renderer path, and
+:class:`MujocoAdapter`, the base of those backends' adapters.
 
 Each adapter owns a :class:`MujocoFrames` (its own ``mujoco.Renderer``: two envs rendering through
 Gymnasium's shared MujocoRenderer corrupt each other's frames). ``render_quality`` switches MSAA, shadows
@@ -22,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from marvl_envs.errors import MarvlError
-from marvl_envs.sim.base import rotate_upright
+from marvl_envs.sim.base import BackendAdapter, rotate_upright
 from marvl_envs.specs import CameraSpec
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # headless; must be set before mujoco is first imported
@@ -253,3 +254,31 @@ def restore_exact_state(model: Any, data: Any, state: dict[str, Any]) -> None:
     mujoco.mj_setState(model, data, state["physics"], mujoco.mjtState.mjSTATE_INTEGRATION)
     for name, value in state["kinematics"].items():
         getattr(data, name)[:] = value
+
+
+class MujocoAdapter(BackendAdapter):
+    """The base of the MuJoCo adapters (Meta-World, Fetch, Franka Kitchen): the display is checked at make (before
+    the backend env is built), the backend env (``self.env``) is drawn by a :class:`MujocoFrames` of the adapter's
+    own (:meth:`_init_frames`, once the env is built) at the make option ``render_quality``, and closing closes
+    both."""
+
+    env: Any
+    frames: MujocoFrames
+
+    def _open(self) -> None:
+        """What a subclass's ``_open`` does first (``super()._open()``)."""
+        check_display()
+        self.render_quality = self.options.render_quality
+
+    def _init_frames(self, model: Any, data: Any, xml_path: str | None) -> None:
+        self.frames = MujocoFrames(model, data, self.image_size, self.render_quality, xml_path)
+
+    def render(self, camera: CameraSpec | None = None) -> np.ndarray:
+        return self.frames.render(camera or self.camera)
+
+    def close_renderer(self) -> None:
+        self.frames.close()
+
+    def close(self) -> None:
+        self.close_renderer()
+        self.env.close()

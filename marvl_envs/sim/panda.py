@@ -19,6 +19,7 @@ Renderers (``renderer``; docs/site/performance.md "Rendering" has the measuremen
 
 from __future__ import annotations
 
+import dataclasses
 import gc
 import importlib.util
 import logging
@@ -32,17 +33,11 @@ from contextlib import contextmanager
 from typing import Any
 
 import numpy as np
-from gymnasium import spaces
 
 from marvl_envs.backends import PYBULLET_RENDERERS, SimOptions
 from marvl_envs.errors import MarvlError, unknown_choice
-from marvl_envs.sim.base import (
-    OBSERVATION_FORMS,
-    SimAdapter,
-    format_goal_observation,
-    goal_observation_space,
-    rotate_upright,
-)
+from marvl_envs.sim.base import rotate_upright
+from marvl_envs.sim.goal_conditioned import GoalConditionedAdapter
 from marvl_envs.sim.panda_oracles import (
     PANDA_GYM_IDS,
     PANDA_SIGNALS,
@@ -172,49 +167,36 @@ def tiny_frame(client: Any, camera: CameraSpec, width: int, height: int, shadow:
     return np.asarray(rgba, dtype=np.uint8).reshape(height, width, 4)[..., :3]
 
 
-class PandaAdapter(SimAdapter):
-    @classmethod
-    def build(
-        cls, task: TaskSpec, suite: SuiteSpec, camera: CameraSpec, image_size: tuple[int, int], options: SimOptions
-    ) -> PandaAdapter:
-        return cls(task, suite, camera, image_size, options.observation, renderer=options.pybullet_renderer)
-
+class PandaAdapter(GoalConditionedAdapter):
     def __init__(
         self,
         task: TaskSpec,
         suite: SuiteSpec,
         camera: CameraSpec,
         image_size: tuple[int, int],
-        observation: str = "flat",
+        options: SimOptions | None = None,
+        *,
         renderer: str | None = None,
     ) -> None:
-        super().__init__(task, suite, camera, image_size)
-        renderer = renderer or suite.pybullet_renderer
+        """``renderer``: the ``pybullet_renderer`` option, for an adapter constructed directly (tests, benchmarks)."""
+        if renderer is not None:
+            options = dataclasses.replace(options or SimOptions(), pybullet_renderer=renderer)
+        super().__init__(task, suite, camera, image_size, options)
+
+    def _open(self) -> None:
+        renderer = self.options.pybullet_renderer or self.suite.pybullet_renderer  # unset: the suite's
+        # Backend.check_options only asks whether the option applies; its value is checked here
         if renderer not in PYBULLET_RENDERERS:
             raise unknown_choice("pybullet_renderer", renderer, PYBULLET_RENDERERS)
         with _captured_fds():  # pybullet prints its build time on import
-            import gymnasium as gym
             import pybullet  # noqa: F401
 
-        by_gym_id = {gym_id: name for name, gym_id in PANDA_GYM_IDS.items()}
-        if task.backend_task not in by_gym_id:
-            raise unknown_choice("Panda-Gym task", task.backend_task, by_gym_id, "check backend_task")
-        if observation not in OBSERVATION_FORMS:
-            raise unknown_choice("observation form", observation, OBSERVATION_FORMS)
-        self.panda_task = by_gym_id[task.backend_task]
+        self.panda_task = self._task_name(PANDA_GYM_IDS, "Panda-Gym task")
         self.requested_renderer = renderer
         self.renderer = renderer  # the one in effect: "tiny" when the EGL plugin could not load
-        self.env: Any = self._make_env()  # panda_gym's RobotTaskEnv
-        self.max_episode_steps = int(gym.spec(task.backend_task).max_episode_steps or 50)
-        self.max_rollout_steps = 4 * self.max_episode_steps  # the unwrapped env has no time limit
-        self.observation = observation
-        self.observation_space = goal_observation_space(self.env.observation_space, observation)
-        self.action_space = spaces.Box(-1.0, 1.0, shape=self.env.action_space.shape, dtype=np.float32)
+        self.env = self._make_env()  # panda_gym's RobotTaskEnv
+        self._init_goal_env()
         self.signal_names = PANDA_SIGNALS[self.panda_task]
-        self._obs: dict[str, np.ndarray] = {}
-        self._init_obs: dict[str, np.ndarray] = {}
-        self._info: dict[str, Any] = {}
-        self._steps = 0
         self._dirty = False  # stepped or reset since the simulator was built
 
     def _make_env(self) -> Any:
@@ -259,9 +241,6 @@ class PandaAdapter(SimAdapter):
         if _egl_holder() is self:
             _egl_owner.clear()
 
-    def _format(self, obs: dict[str, np.ndarray]) -> Any:
-        return format_goal_observation(obs, self.observation)
-
     def reset(self, seed: int | None, fresh: bool = False) -> tuple[Any, dict[str, Any]]:
         if fresh and self._dirty:
             # PyBullet keeps solver/contact caches across panda-gym's resets (neither zeroing velocities
@@ -271,32 +250,10 @@ class PandaAdapter(SimAdapter):
             self.env = self._make_env()
         self._dirty = True
         obs, info = self.env.reset(seed=None if seed is None else int(seed))
-        self._obs, self._init_obs = obs, {k: np.array(v) for k, v in obs.items()}
-        self._info = {"is_success": bool(info.get("is_success", False))}
-        self._steps = 0
-        return self._format(obs), dict(self._info)
+        return self._start_episode(obs, info.get("is_success", False))
 
-    def step(self, action: np.ndarray) -> tuple[Any, dict[str, Any]]:
-        obs, _, _, _, info = self.env.step(np.asarray(action, dtype=np.float32))
-        self._obs = obs
-        self._info = {"is_success": bool(info.get("is_success", False)), "dense_reward": self._dense(obs)}
-        self._steps += 1
-        return self._format(obs), self._info
-
-    def _dense(self, obs: dict[str, np.ndarray]) -> float:
-        # panda-gym's own dense reward (negative goal distance; angle distance for flip)
-        task = self.env.task
-        saved, task.reward_type = task.reward_type, "dense"
-        try:
-            return float(task.compute_reward(obs["achieved_goal"], obs["desired_goal"], {}))
-        finally:
-            task.reward_type = saved
-
-    def is_success(self, info: dict[str, Any]) -> bool:
-        return bool(info.get("is_success", False))
-
-    def dense_reward(self, info: dict[str, Any]) -> float:
-        return float(info.get("dense_reward", 0.0))
+    def _reward_env(self) -> Any:
+        return self.env.task  # panda-gym's task computes the reward
 
     def make_oracle(self) -> Callable[[], np.ndarray]:
         oracle = make_panda_oracle(self.panda_task)
@@ -336,11 +293,6 @@ class PandaAdapter(SimAdapter):
     def set_state(self, state: dict[str, Any]) -> None:
         self.env.restore_state(state["state_id"])
         self._obs, self._info, self._steps = dict(state["obs"]), dict(state["info"]), state["steps"]
-
-    def backend_version(self) -> str:
-        from importlib.metadata import version
-
-        return f"panda-gym {version('panda-gym')}, pybullet {version('pybullet')}"
 
     def close(self) -> None:
         self._release()
