@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -14,6 +14,9 @@ from marvl_envs.reward.modes import MODES, RewardParams, reference_mode
 from marvl_envs.specs import CameraSpec, TaskSpec
 from marvl_envs.training.evaluation.failures import FailureConfig, episode_records, failure_rollouts, score_camera
 from marvl_envs.training.evaluation.rollouts import CameraReward, Curve, Episode, run_episode, switch_camera
+
+if TYPE_CHECKING:
+    from marvl_envs.env import MarvlEnv
 
 EXTRA_AFTER_SUCCESS = 10  # oracle episodes end this many steps after the first success
 ORACLE_METRICS = ("spearman_time", "spearman_dense", "drop_fraction_time", "drop_fraction_dense")
@@ -85,16 +88,8 @@ def evaluate_task(
 
     ``failures``: also roll its failure kinds from every oracle episode and score them (``result["failures"]``).
     """
-    from marvl_envs.env import MarvlEnv, check_image_size, resolve_image_size
-
     reg = catalog.registry()
-    size = check_image_size(image_size)  # None: the suite's
-    if image_size == "auto":  # the frame an RL env with this encoder renders (MarvlEnv's image_size="auto")
-        size = resolve_image_size(None, reg.suites[reg.tasks[task].suite].image_size, encoder)
-    # None: the suite's
-    env = MarvlEnv(
-        task, reward="sparse", image_size=size, render_quality=render_quality, pybullet_renderer=pybullet_renderer
-    )
+    env = _evaluation_env(task, encoder, image_size, render_quality, pybullet_renderer)
     try:
         specs = {c: reg.camera(task, c) for c in cameras}
         every_cam = {c: reg.camera(task, c) for c in dict.fromkeys([*cameras, *switch_cameras])}
@@ -109,17 +104,7 @@ def evaluate_task(
 
         # 2. oracle episodes; each evaluated camera also gets a switching schedule starting from itself
         cycles = {c: [c, *[s for s in switch_cameras if s != c]] for c in cameras}
-
-        def oracle_cams(t: int) -> list[CameraSpec]:
-            names = (
-                set(cameras) if t == 0 else {*cameras, *(switch_camera(cycles[c], switch_every, t) for c in cameras)}
-            )
-            return [every_cam[n] for n in every_cam if n in names]
-
-        limit = env.max_episode_steps
-        oracle = [
-            run_episode(env, encoder, s, "oracle", oracle_cams, limit, EXTRA_AFTER_SUCCESS, on_step) for s in seeds
-        ]
+        oracle = _oracle_episodes(env, encoder, seeds, every_cam, cameras, cycles, switch_every, on_step)
         # 3. random-policy episodes (seeded like the oracle's layouts, random actions)
         rand_cams = list(specs.values())
         random_eps = [
@@ -131,7 +116,63 @@ def evaluate_task(
     finally:
         env.close()
 
-    result: dict[str, Any] = {
+    result = _task_record(env, params, backend, cal, oracle, random_eps)
+    for c in cameras:
+        result["cameras"][c], result["traces"][c] = _camera_metrics(
+            rewards[c], modes, oracle, random_eps, cycles[c], switch_every, c in held_out
+        )
+    if failures is not None:
+        result["failures"] = _failure_metrics(
+            rewards, encoder, env.task_spec, modes, {"expert": oracle, "random": random_eps, **rolled}, failures, result
+        )
+    return result
+
+
+def _evaluation_env(
+    task: str, encoder: Any, image_size: int | str | None, render_quality: str | None, pybullet_renderer: str | None
+) -> MarvlEnv:
+    """A sparse-reward env of ``task`` that renders the frames to score; the encoder is the caller's, not its own."""
+    from marvl_envs.env import MarvlEnv, check_image_size, resolve_image_size
+
+    reg = catalog.registry()
+    size = check_image_size(image_size)  # None: the suite's
+    if image_size == "auto":  # the frame an RL env with this encoder renders (MarvlEnv's image_size="auto")
+        size = resolve_image_size(None, reg.suites[reg.tasks[task].suite].image_size, encoder)
+    return MarvlEnv(
+        task, reward="sparse", image_size=size, render_quality=render_quality, pybullet_renderer=pybullet_renderer
+    )
+
+
+def _oracle_episodes(
+    env: MarvlEnv,
+    encoder: Any,
+    seeds: Sequence[int],
+    every_cam: dict[str, CameraSpec],
+    cameras: Sequence[str],
+    cycles: dict[str, list[str]],
+    switch_every: int,
+    on_step: Callable[[], None],
+) -> list[Episode]:
+    """The expert on each seed, rendering at each step the evaluated cameras and where their switch cycles are."""
+
+    def oracle_cams(t: int) -> list[CameraSpec]:
+        names = set(cameras) if t == 0 else {*cameras, *(switch_camera(cycles[c], switch_every, t) for c in cameras)}
+        return [every_cam[n] for n in every_cam if n in names]
+
+    limit = env.max_episode_steps
+    return [run_episode(env, encoder, s, "oracle", oracle_cams, limit, EXTRA_AFTER_SUCCESS, on_step) for s in seeds]
+
+
+def _task_record(
+    env: MarvlEnv,
+    params: RewardParams,
+    backend: str,
+    cal: list[Episode],
+    oracle: list[Episode],
+    random_eps: list[Episode],
+) -> dict[str, Any]:
+    """A task's result before scoring: what it is, the settings, and which episodes were rolled."""
+    return {
         "n_stages": len(env.task_spec.stages),
         "instruction": env.task_spec.instruction,
         "stages": [s.text for s in env.task_spec.stages],
@@ -153,15 +194,6 @@ def evaluate_task(
         "cameras": {},
         "traces": {},
     }
-    for c in cameras:
-        result["cameras"][c], result["traces"][c] = _camera_metrics(
-            rewards[c], modes, oracle, random_eps, cycles[c], switch_every, c in held_out
-        )
-    if failures is not None:
-        result["failures"] = _failure_metrics(
-            rewards, encoder, env.task_spec, modes, {"expert": oracle, "random": random_eps, **rolled}, failures, result
-        )
-    return result
 
 
 def _failure_metrics(
