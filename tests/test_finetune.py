@@ -14,6 +14,7 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
+from marvl_envs import catalog  # noqa: E402
 from marvl_envs.encoders import BackboneError, BackboneUnavailable, clear_encoder_cache, get_encoder  # noqa: E402
 from marvl_envs.encoders.image_towers import image_tower  # noqa: E402
 from marvl_envs.training.finetune import losses, train  # noqa: E402
@@ -232,6 +233,8 @@ def test_finetuned_mini_keeps_minis_reward_settings(data_dir: Path, tmp_path: Pa
     run = finetune(data_dir, tmp_path / "mini-run", FinetuneConfig.smoke("mini"), progress=False)
     env = gym.make("MARVL-reach-v0", backbone=f"finetuned:{run}")
     try:
-        assert env.unwrapped.params.stage_threshold == 0.97  # registry/reward.toml [reward.by_backbone.mini]
+        # the base's own table: the shipped mini's is [reward.by_backbone.mini-v2] (trained on the expert's clock)
+        expected = catalog.registry().reward_by_backbone["mini-v2"]["stage_threshold"]
+        assert env.unwrapped.params.stage_threshold == expected != 0.997
     finally:
         env.close()

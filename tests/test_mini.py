@@ -297,18 +297,50 @@ def test_continuing_from_a_missing_folder_names_it_before_collecting(tmp_path):
 
 def test_retrained_weights_keep_minis_reward_settings(tmp_path):
     # `backbone="mini:<dir>"` (weights from `marvl train-backbone`) is still a mini: registry/reward.toml's
-    # [reward.by_backbone.mini] applies, not the paper's CLIP-tuned stage_threshold of 0.997
+    # by_backbone table of its label kind applies (state labels: [mini]; the expert's clock: [mini-v2]), not the
+    # paper's CLIP-tuned stage_threshold of 0.997
     import shutil
 
     import gymnasium as gym
 
     pytest.importorskip("metaworld")
     import marvl_envs  # noqa: F401
+    from marvl_envs import catalog
 
-    shutil.copytree(shipped_weights_dir(), tmp_path / "retrained")
-    env = gym.make("MARVL-reach-v0", backbone=f"mini:{tmp_path / 'retrained'}")
+    defaults = catalog.registry().reward_by_backbone
+    assert defaults["mini"]["stage_threshold"] != defaults["mini-v2"]["stage_threshold"]  # else this proves nothing
+    clock = shutil.copytree(shipped_weights_dir(), tmp_path / "clock")
+    state = shutil.copytree(shipped_weights_dir(), tmp_path / "state")
+    cfg = json.loads((state / "config.json").read_text())
+    cfg["training"]["labels"] = "state"  # as train-backbone writes it now
+    (state / "config.json").write_text(json.dumps(cfg))
+    for folder, key in ((clock, "mini-v2"), (state, "mini")):
+        env = gym.make("MARVL-reach-v0", backbone=f"mini:{folder}")
+        try:
+            assert env.unwrapped.params.stage_threshold == defaults[key]["stage_threshold"] != 0.997, key
+        finally:
+            env.close()
+
+
+def test_the_clock_trained_weights_load_as_mini_v2_too():
+    # results made with these weights (docs/eval/, the RL grid) stay reproducible under a name that never changes
+    import gymnasium as gym
+
+    pytest.importorskip("metaworld")
+    import marvl_envs  # noqa: F401
+    from marvl_envs import catalog
+    from marvl_envs.encoders.mini import file_sha256
+
+    clear_encoder_cache()
+    v2 = get_encoder("mini-v2", device="cpu")
+    assert v2.spec == "mini-v2" and v2.weights_dir == shipped_weights_dir("mini-v2")
+    assert v2.weights_id == file_sha256(shipped_weights_dir("mini-v2") / "model.safetensors")
+    assert v2.reward_key == "mini-v2"
+    env = gym.make("MARVL-reach-v0", backbone="mini-v2")
     try:
-        assert env.unwrapped.params.stage_threshold == 0.97
+        expected = catalog.registry().reward_by_backbone["mini-v2"]["stage_threshold"]
+        assert env.unwrapped.params.stage_threshold == expected
+        assert env.unwrapped.reward_model.encoder.spec == "mini-v2"
     finally:
         env.close()
 

@@ -97,8 +97,9 @@ class FinetunedEncoder(TorchEncoder):
 
     @property
     def reward_key(self) -> str:
-        """The spec whose registry ``by_backbone`` reward settings apply: the base backbone's."""
-        return self.base.spec
+        """The spec whose registry ``by_backbone`` reward settings apply: the base backbone's own key (the shipped
+        ``mini``'s is ``mini-v2``, the table of towers trained on the expert's clock), else its spec."""
+        return str(getattr(self.base, "reward_key", self.base.spec))
 
     @property
     def weights_id(self) -> str:
