@@ -14,7 +14,7 @@ import inspect
 import os
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import gymnasium as gym
 import numpy as np
@@ -31,7 +31,11 @@ from marvl_envs.reward.shaping import Shaping, check_task_reward, task_reward_of
 from marvl_envs.reward.state import StateReward, task_progress
 from marvl_envs.reward.vlm import FrameSetup
 from marvl_envs.sim.base import SimAdapter
-from marvl_envs.specs import GOAL_MODES, GOAL_OBSERVATIONS, LAYOUTS, RENDER_QUALITIES, CameraSpec
+from marvl_envs.specs import GOAL_MODES, GOAL_OBSERVATIONS, LAYOUTS, RENDER_QUALITIES, CameraSpec, SuiteSpec
+
+if TYPE_CHECKING:
+    from marvl_envs.encoders import Encoder
+    from marvl_envs.reward.vlm import VlmReward
 
 INVALID_ACTION_POLICIES = ("raise", "clip")
 
@@ -214,6 +218,55 @@ class MarvlEnv(gym.Env):
         **reward_params: Any,
     ) -> None:
         reg = catalog.registry()
+        suite = self._resolve_task(task, camera, id_camera)
+        if render_mode not in (None, *self.metadata["render_modes"]):
+            raise unknown_choice("render_mode", render_mode, self.metadata["render_modes"])
+        self.render_mode = render_mode
+        quality = render_quality or suite.render_quality
+        _check_options(suite, render_quality, quality, invalid_action, goal_mode, terminate_on_success, calibration)
+        _check_reward_params(reward_params)
+        # what pickling rebuilds the env from (see __getstate__)
+        self._init_kwargs = dict(
+            task=task, camera=camera, reward=reward, backbone=backbone, render_mode=render_mode,
+            render_quality=render_quality, image_size=image_size, observation=observation,
+            goal_observation=goal_observation, layout=layout, layout_seed=layout_seed,
+            pybullet_renderer=pybullet_renderer, terminate_on_success=terminate_on_success,
+            invalid_action=invalid_action, goal_mode=goal_mode, calibration=calibration, device=device,
+            precision=precision, runtime=runtime, task_reward=task_reward, shaping=shaping, gamma=gamma,
+            info_embedding=info_embedding, id_camera=id_camera, **reward_params,
+        )  # fmt: skip
+        requested_size = check_image_size(image_size)  # before anything is built
+        self.terminate_on_success = bool(terminate_on_success)
+        self.invalid_action = invalid_action
+        self.sim_render_quality, self.observation_form = quality, observation
+        self._set_layout(suite, goal_observation, layout, layout_seed)
+        self.pybullet_renderer = pybullet_renderer
+        self.mode: RewardMode = get_mode(reward or reg.reward.get("mode", "marvl"))  # before building a simulator
+        self.task_reward = check_task_reward(task_reward)
+        self.info_embedding = check_info_embedding(info_embedding, self.mode)
+        self.shaping = Shaping.of(shaping, gamma, self.mode)
+        encoder = None
+        if self.mode.uses_vlm:  # built first: "auto" renders at the size the encoder consumes
+            encoder = build_encoder(backbone, device=device, precision=precision, runtime=runtime)
+        self._build_adapter(suite, requested_size, encoder, quality, observation)
+
+        self.reward_model = None
+        if self.mode.uses_vlm:
+            assert encoder is not None
+            self.reward_model = self._build_vlm_reward(encoder, backbone, goal_mode, calibration, reward_params)
+            self.params = self.reward_model.params
+        else:
+            self.params = resolve_params(reg.reward, self.task_spec.reward, reward_params)  # no backbone here
+        self.state_reward = self._build_state_reward(suite, task, calibration)
+        self._potential = 0.0  # potential-based shaping: the previous state's r_vlm
+        self._frame: np.ndarray | None = None
+        self._steps = 0
+        self._needs_reset = True
+
+    # --- construction helpers ----------------------------------------------------------------------------------
+    def _resolve_task(self, task: str, camera: str | Mapping[str, Any] | None, id_camera: str | None) -> SuiteSpec:
+        """Set :attr:`task_spec` and :attr:`camera_spec`; returns the task's suite."""
+        reg = catalog.registry()
         if task not in reg.tasks:
             raise unknown_choice("task", task, reg.tasks, "see marvl_envs.ENV_IDS or `marvl list`")
         self.task_spec = reg.tasks[task]
@@ -224,72 +277,28 @@ class MarvlEnv(gym.Env):
                 f"default-camera id MARVL-{task}-v0, or use the id of the camera you want"
             )
         self.camera_spec = self._resolve_camera(camera)
-        if render_mode not in (None, *self.metadata["render_modes"]):
-            raise unknown_choice("render_mode", render_mode, self.metadata["render_modes"])
-        self.render_mode = render_mode
-        quality = render_quality or suite.render_quality
-        if quality not in RENDER_QUALITIES:
-            raise unknown_choice("render_quality", quality, RENDER_QUALITIES)
-        backend(suite.backend).check_render_quality(render_quality)
-        if invalid_action not in INVALID_ACTION_POLICIES:
-            raise unknown_choice("invalid_action", invalid_action, INVALID_ACTION_POLICIES)
-        if goal_mode is not None and goal_mode not in GOAL_MODES:
-            raise unknown_choice("goal_mode", goal_mode, GOAL_MODES)
-        if not isinstance(terminate_on_success, (bool, np.bool_)):  # bool("no") is True
-            raise MarvlError(f"terminate_on_success={terminate_on_success!r}: expected True or False")
-        if calibration is not None and not isinstance(calibration, (str, os.PathLike)):
-            raise MarvlError(
-                f'calibration={calibration!r}: expected the path of a `marvl calibrate` file, "auto" or None'
-            )
-        for key in reward_params:
-            if key not in REWARD_PARAMS or key == "mode":
-                valid = [*sorted(set(REWARD_PARAMS) - {"mode"}), *make_options()]
-                raise unknown_option("MarvlEnv.__init__", key, valid, "these are gym.make keyword arguments")
-        self._init_kwargs = dict(
-            task=task,
-            camera=camera,
-            reward=reward,
-            backbone=backbone,
-            render_mode=render_mode,
-            render_quality=render_quality,
-            image_size=image_size,
-            observation=observation,
-            goal_observation=goal_observation,
-            layout=layout,
-            layout_seed=layout_seed,
-            pybullet_renderer=pybullet_renderer,
-            terminate_on_success=terminate_on_success,
-            invalid_action=invalid_action,
-            goal_mode=goal_mode,
-            calibration=calibration,
-            device=device,
-            precision=precision,
-            runtime=runtime,
-            task_reward=task_reward,
-            shaping=shaping,
-            gamma=gamma,
-            info_embedding=info_embedding,
-            id_camera=id_camera,
-            **reward_params,
-        )
-        requested_size = check_image_size(image_size)  # before anything is built
-        self.terminate_on_success = bool(terminate_on_success)
-        self.invalid_action = invalid_action
-        self.sim_render_quality, self.observation_form = quality, observation
+        return suite
+
+    def _set_layout(
+        self, suite: SuiteSpec, goal_observation: str | None, layout: str | None, layout_seed: int | None
+    ) -> None:
+        """Set the goal observation and the layout; a fixed layout without ``layout_seed`` is drawn at reset."""
         if goal_observation is not None and goal_observation not in GOAL_OBSERVATIONS:
             raise unknown_choice("goal_observation", goal_observation, GOAL_OBSERVATIONS)
         self.goal_observation = goal_observation
         self.layout = _backend_layout(suite.backend, goal_observation, layout, layout_seed)
         self.layout_seed = None if layout_seed is None else int(layout_seed)
         self._fixed_episode_seed: int | None = None  # a fixed layout's backend seed once drawn
-        self.pybullet_renderer = pybullet_renderer
-        self.mode: RewardMode = get_mode(reward or reg.reward.get("mode", "marvl"))  # before building a simulator
-        self.task_reward = check_task_reward(task_reward)
-        self.info_embedding = check_info_embedding(info_embedding, self.mode)
-        self.shaping = Shaping.of(shaping, gamma, self.mode)
-        encoder = None
-        if self.mode.uses_vlm:  # built first: "auto" renders at the size the encoder consumes
-            encoder = build_encoder(backbone, device=device, precision=precision, runtime=runtime)
+
+    def _build_adapter(
+        self,
+        suite: SuiteSpec,
+        requested_size: tuple[int, int] | None,
+        encoder: Encoder | None,
+        quality: str,
+        observation: str,
+    ) -> None:
+        """The frame size, the simulator and what it bounds: spaces and the episode length."""
         self.image_size = resolve_image_size(requested_size, suite.image_size, encoder)
         self.sim = self._make_sim(quality, observation)
         self.observation_space = self.sim.observation_space
@@ -297,35 +306,39 @@ class MarvlEnv(gym.Env):
         declared = self.task_spec.max_episode_steps or suite.max_episode_steps
         self.max_episode_steps = min(declared or self.sim.max_episode_steps, self.sim.max_episode_steps)
 
-        self.reward_model = None
-        if self.mode.uses_vlm:
-            assert encoder is not None
-            self.reward_model = build_vlm_reward(
-                task=self.task_spec,
-                camera=self.camera_spec,
-                frames=FrameSetup(self.image_size, quality, getattr(self.sim, "renderer", "tiny"), self._layout_key()),
-                options=SimOptions(quality, observation, goal_observation, pybullet_renderer),
-                encoder=encoder,
-                backbone=backbone,
-                mode=self.mode,
-                goal_mode=goal_mode or self.task_spec.goal_mode,
-                calibration=calibration,
-                overrides=reward_params,
-            )
-            self.params = self.reward_model.params
-        else:
-            self.params = resolve_params(reg.reward, self.task_spec.reward, reward_params)  # no backbone here
-        self.state_reward: StateReward | None = None
-        if self.mode.from_state:
-            available = backend(suite.backend).signals[self.task_spec.backend_task]
-            progress = task_progress(self.task_spec, available)
-            self.state_reward = StateReward(self.mode, self.params, progress, task, calibration)
-        self._potential = 0.0  # potential-based shaping: the previous state's r_vlm
-        self._frame: np.ndarray | None = None
-        self._steps = 0
-        self._needs_reset = True
+    def _build_vlm_reward(
+        self,
+        encoder: Encoder,
+        backbone: str | None,
+        goal_mode: str | None,
+        calibration: str | os.PathLike[str] | None,
+        reward_params: Mapping[str, Any],
+    ) -> VlmReward:
+        """The VLM reward for frames as this env renders them (its calibration key includes their layout)."""
+        quality = self.sim_render_quality
+        return build_vlm_reward(
+            task=self.task_spec,
+            camera=self.camera_spec,
+            frames=FrameSetup(self.image_size, quality, getattr(self.sim, "renderer", "tiny"), self._layout_key()),
+            options=SimOptions(quality, self.observation_form, self.goal_observation, self.pybullet_renderer),
+            encoder=encoder,
+            backbone=backbone,
+            mode=self.mode,
+            goal_mode=goal_mode or self.task_spec.goal_mode,
+            calibration=calibration,
+            overrides=reward_params,
+        )
 
-    # --- construction helpers ----------------------------------------------------------------------------------
+    def _build_state_reward(
+        self, suite: SuiteSpec, task: str, calibration: str | os.PathLike[str] | None
+    ) -> StateReward | None:
+        """The reward of a mode computed from the backend's state signals; None for the other modes."""
+        if not self.mode.from_state:
+            return None
+        available = backend(suite.backend).signals[self.task_spec.backend_task]
+        progress = task_progress(self.task_spec, available)
+        return StateReward(self.mode, self.params, progress, task, calibration)
+
     def _resolve_camera(self, camera: str | Mapping[str, Any] | None) -> CameraSpec:
         reg = catalog.registry()
         suite = self.task_spec.suite
@@ -550,6 +563,37 @@ def check_info_embedding(info_embedding: Any, mode: RewardMode) -> bool:
             "(use e.g. reward='marvl', or a VLM mode with rho=0 to train on the task reward alone)"
         )
     return bool(info_embedding)
+
+
+def _check_options(
+    suite: SuiteSpec,
+    render_quality: str | None,
+    quality: str,
+    invalid_action: str,
+    goal_mode: str | None,
+    terminate_on_success: Any,
+    calibration: Any,
+) -> None:
+    """Refuse MarvlEnv options of a wrong value or type before anything is built (``quality``: the one used)."""
+    if quality not in RENDER_QUALITIES:
+        raise unknown_choice("render_quality", quality, RENDER_QUALITIES)
+    backend(suite.backend).check_render_quality(render_quality)
+    if invalid_action not in INVALID_ACTION_POLICIES:
+        raise unknown_choice("invalid_action", invalid_action, INVALID_ACTION_POLICIES)
+    if goal_mode is not None and goal_mode not in GOAL_MODES:
+        raise unknown_choice("goal_mode", goal_mode, GOAL_MODES)
+    if not isinstance(terminate_on_success, (bool, np.bool_)):  # bool("no") is True
+        raise MarvlError(f"terminate_on_success={terminate_on_success!r}: expected True or False")
+    if calibration is not None and not isinstance(calibration, (str, os.PathLike)):
+        raise MarvlError(f'calibration={calibration!r}: expected the path of a `marvl calibrate` file, "auto" or None')
+
+
+def _check_reward_params(reward_params: Mapping[str, Any]) -> None:
+    # **reward_params would swallow any misspelt gym.make option: name them all in the error
+    for key in reward_params:
+        if key not in REWARD_PARAMS or key == "mode":
+            valid = [*sorted(set(REWARD_PARAMS) - {"mode"}), *make_options()]
+            raise unknown_option("MarvlEnv.__init__", key, valid, "these are gym.make keyword arguments")
 
 
 def layout_for(env_id: str, goal_observation: str | None = None, layout: str | None = None) -> str:
