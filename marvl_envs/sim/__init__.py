@@ -11,52 +11,6 @@ when the backend table builds an env).
 
 from __future__ import annotations
 
-from marvl_envs.backends import (
-    BACKENDS,
-    FETCH_GYM_IDS,
-    FETCH_SIGNALS,
-    FETCH_TASKS,
-    KITCHEN_BACKEND_TASKS,
-    KITCHEN_COMPLETE,
-    KITCHEN_SIGNALS,
-    KITCHEN_SUBTASKS,
-    METAWORLD_INFO_SIGNALS,
-    METAWORLD_SIGNALS,
-    METAWORLD_STATE_SIGNALS,
-    METAWORLD_TASKS,
-    PANDA_GYM_IDS,
-    PANDA_SIGNALS,
-    PANDA_TASKS,
-    PYBULLET_RENDERERS,
-    Backend,
-    MissingBackendError,
-    SimOptions,
-    backend,
-    kitchen_signal_name,
-    register_backend,
-)
-
-__all__ = [
-    "BACKENDS",
-    "FETCH_GYM_IDS",
-    "FETCH_SIGNALS",
-    "FETCH_TASKS",
-    "KITCHEN_BACKEND_TASKS",
-    "KITCHEN_COMPLETE",
-    "KITCHEN_SIGNALS",
-    "KITCHEN_SUBTASKS",
-    "METAWORLD_INFO_SIGNALS",
-    "METAWORLD_SIGNALS",
-    "METAWORLD_STATE_SIGNALS",
-    "METAWORLD_TASKS",
-    "PANDA_GYM_IDS",
-    "PANDA_SIGNALS",
-    "PANDA_TASKS",
-    "PYBULLET_RENDERERS",
-    "Backend",
-    "MissingBackendError",
-    "SimOptions",
-    "backend",
-    "kitchen_signal_name",
-    "register_backend",
-]
+# the table's own __all__, so a name added to marvl_envs.backends is re-exported here without a second list
+from marvl_envs.backends import *  # noqa: F403
+from marvl_envs.backends import __all__ as __all__
