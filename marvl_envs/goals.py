@@ -6,8 +6,8 @@ Layout of the shipped set (``goals/`` in the source tree, ``marvl_envs/data/goal
 
 ``frames.webp`` is one lossless WebP holding the set's frames stacked top to bottom: the start frame, then
 stage 0, stage 1, ... (each ``image_shape``, so the file is ``(1 + stages) * H`` pixels tall). One file per set
-is ~2.7x smaller than a PNG per frame (WebP's back references reach the frame above, which differs only where the
-robot and objects moved) and decodes faster; the pixels are the same.
+is ~2.8x smaller than a PNG per frame (the shipped sets: 46 MB of PNGs, 16.3 MB of WebP; WebP's back references
+reach the frame above, which differs only where the robot and objects moved); the pixels are the same.
 The manifest records the seed, backend version, camera pose, the step of every boundary and
 each frame's sha256 (of its decoded pixels, not of a file's bytes), so a stale or edited image is detected,
 never silently used. Sets written by marvl-envs 0.1.0 (``start.png``, ``stage-<i>.png``, a ``file`` per manifest

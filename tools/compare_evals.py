@@ -42,13 +42,18 @@ def load(specs: list[str]) -> dict[str, dict[str, Any]]:
     return reports
 
 
+def graded(reports: dict[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    """The reports run with ``--failures`` (the others have no failure metrics)."""
+    return {label: rep for label, rep in reports.items() if rep.get("failure_summary")}
+
+
 def fmt(value: Any) -> str:
     return "–" if value is None or not math.isfinite(float(value)) else f"{float(value):+.3f}"
 
 
 def target_counts(reports: dict[str, dict[str, Any]]) -> str:
     """Rows: metric x mode; columns: reports; cells ``met/of (held-out met/of)``."""
-    with_failures = {k: r for k, r in reports.items() if r.get("failure_summary")}
+    with_failures = graded(reports)
     if not with_failures:
         return ""
     labels = list(with_failures)
@@ -69,7 +74,7 @@ def target_counts(reports: dict[str, dict[str, Any]]) -> str:
 
 def per_task(reports: dict[str, dict[str, Any]], mode: str, group: str = "seen") -> str:
     """Rows: tasks; columns: each failure metric as ``before -> after`` over the reports, for ``mode``."""
-    with_failures = {k: r for k, r in reports.items() if r.get("failure_summary")}
+    with_failures = graded(reports)
     if not with_failures:
         return ""
     metrics = [*FAILURE_TARGETS, "voc", "kendall_tau"]
@@ -128,7 +133,7 @@ def figure(reports: dict[str, dict[str, Any]], mode: str, out: Path) -> None:
     import matplotlib.pyplot as plt
     import numpy as np
 
-    with_failures = {k: r for k, r in reports.items() if r.get("failure_summary")}
+    with_failures = graded(reports)
     tasks = list(next(iter(with_failures.values()))["failure_summary"]["tasks"])
     fig, axes = plt.subplots(1, len(FAILURE_TARGETS), figsize=(4.2 * len(FAILURE_TARGETS), 4.2), sharey=False)
     width = 0.8 / len(with_failures)
@@ -170,7 +175,7 @@ def main(argv: list[str] | None = None) -> int:
     for title, text in parts:
         if text:
             print(f"### {title}\n\n{text}\n")
-    if a.png is not None and any(r.get("failure_summary") for r in reports.values()):
+    if a.png is not None and graded(reports):
         figure(reports, a.mode, a.png)
         print(f"wrote {a.png}")
     return 0
