@@ -364,7 +364,11 @@ def _add_eval_reward_parser(sub: argparse._SubParsersAction[argparse.ArgumentPar
     p.add_argument("--held-out-cameras", nargs="+", help="cameras reported separately (e.g. the backbone's held-out)")
     p.add_argument("--seeds", nargs="+", type=int, default=[100, 101, 102], help="oracle seeds (held out)")
     p.add_argument("--calibration-steps", type=int, default=500)
-    p.add_argument("--modes", nargs="+", help="reward modes to score (default: clip vlmrm tdp tdp+cts marvl)")
+    p.add_argument(
+        "--modes", nargs="+",
+        help="reward modes to score (default: clip vlmrm tdp tdp+cts marvl); the state modes marvl-state and progress "
+        "(perfect perception: scored on the simulator's signals) too",
+    )  # fmt: skip
     p.add_argument(
         "--failures", nargs="+", default=["none"], metavar="KIND",
         help="failure rollouts to add and score (hover gate, saturation, Kendall order, reversed/static VOC, "

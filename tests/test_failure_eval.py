@@ -307,3 +307,48 @@ def test_eval_reward_cli_failure_flags() -> None:
         ["eval-reward", "--failures", "hover", "static", "--noise-sigmas", "0.2", "--modes", "marvl"]
     )
     assert args.failures == ["hover", "static"] and args.noise_sigmas == [0.2] and args.modes == ["marvl"]
+
+
+# --- the state modes (perfect perception) scored by the same evaluation ----------------------------------------------
+@pytest.fixture(scope="module")
+def state_run(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    out = tmp_path_factory.mktemp("state-modes")
+    return evaluate_reward(
+        "tiny-random", ["button-press-topdown"], ["corner2", "corner3"], [100], out,
+        modes=["marvl-state", "progress", "clip"], calibration_steps=50, random_steps=10, held_out_cameras=[],
+        image_size=64, progress=False,
+        failure_kinds=("hover", "reversed"), hover_steps=5, figures=False,
+    )  # fmt: skip
+
+
+def test_state_modes_read_no_camera(state_run: dict[str, Any]) -> None:
+    traces = state_run["per_task"]["button-press-topdown"]["failures"]["traces"]
+    for kind in ("expert", "hover after stage 0", "reversed"):
+        for mode in ("marvl-state", "progress"):
+            assert traces["corner2"]["lines"][kind]["modes"][mode] == traces["corner3"]["lines"][kind]["modes"][mode]
+    # while a frame mode on random weights sees two different pictures
+    clip = [traces[c]["lines"]["expert"]["modes"]["clip"] for c in ("corner2", "corner3")]
+    assert clip[0] != clip[1]
+
+
+def test_progress_mode_on_the_expert_and_its_failures(state_run: dict[str, Any]) -> None:
+    cam = state_run["per_task"]["button-press-topdown"]["failures"]["cameras"]["corner2"]["modes"]["progress"]
+    assert cam["voc"] > 0.9  # the expert's progress rises with time
+    assert cam["reversed_voc"] < 0  # and falls when the episode is played backwards
+    # frozen above the button once stage 0's condition holds, the button has not moved: no progress in stage 1
+    # (on reach a frozen arm drifts on toward the goal, Meta-World's mocap lag, and does make progress)
+    assert cam["hover_gate_per_stage"]["1"]["hovering"] == pytest.approx(0.0, abs=0.02)
+    assert cam["hover_gate"] == pytest.approx(0.0, abs=0.02)
+
+
+def test_marvl_state_hover_pays_the_cts_gate_of_no_progress(state_run: dict[str, Any]) -> None:
+    # perfect perception: a step hovering above the button scores 0 on stage 1 (press), so it earns what CTS
+    # pays a score of 0, sigmoid(kappa * (0 - theta_1)), theta_1 calibrated on the random episodes (0.5 if it is 0)
+    from marvl_envs.reward.gating import cts_gate
+
+    task = state_run["per_task"]["button-press-topdown"]
+    theta = task["cameras"]["corner2"]["theta"]["marvl-state"]
+    gate = task["failures"]["cameras"]["corner2"]["modes"]["marvl-state"]["hover_gate_per_stage"]["1"]
+    expected = cts_gate(0.0, theta[1], task["params"]["kappa"])
+    assert gate["hovering"] == pytest.approx(expected, abs=0.02)
+    assert gate["done"] == pytest.approx(1.0)  # the condition holds: progress 1, far above any threshold

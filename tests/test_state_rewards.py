@@ -222,3 +222,24 @@ def test_reading_the_reset_distance_changes_no_rollout(task, monkeypatch):
     with_distance = rollout()
     monkeypatch.setattr(MetaWorldAdapter, "_reset_info", lambda self: {"success": 0.0, "obj_to_target": 0.0})
     assert np.array_equal(with_distance, rollout())
+
+
+def test_a_given_calibrator_serves_every_layout() -> None:
+    from marvl_envs.conditions import Condition
+    from marvl_envs.progress import StageProgress, TaskProgress
+    from marvl_envs.reward.gating import OnlineCalibrator
+    from marvl_envs.reward.modes import MODES, RewardParams
+    from marvl_envs.reward.state import StateReward
+
+    def progress() -> TaskProgress:
+        return TaskProgress([StageProgress.of(Condition.parse("d < 0.1"), {"d"})])
+
+    given = OnlineCalibrator.from_theta([0.2])
+    reward = StateReward(MODES["marvl-state"], RewardParams(), progress(), calibrator=given)
+    for layout in ("episode", "fixed:3", "fixed:4"):  # an own calibrator would start empty on each new layout
+        info = reward.reset({"d": 0.5}, layout=layout)
+        assert reward.calibrator is given and info["theta"] == pytest.approx(0.2)
+        r, diag = reward.step({"d": 0.5})
+        assert not diag["calibrating"] and r == pytest.approx(float(1 / (1 + np.exp(100 * 0.2))))
+    with pytest.raises(MarvlError, match="not both"):
+        StateReward(MODES["marvl-state"], RewardParams(), progress(), calibration="auto", calibrator=given)

@@ -53,21 +53,29 @@ class StateReward:
         progress: TaskProgress,
         task: str = "",
         calibration: str | os.PathLike[str] | None = None,
+        calibrator: OnlineCalibrator | None = None,
     ) -> None:
-        """``calibration``: a ``marvl calibrate`` file, ``"auto"`` or None (online), as for the VLM modes."""
+        """``calibration``: a ``marvl calibrate`` file, ``"auto"`` or None (online), as for the VLM modes.
+
+        ``calibrator``: one threshold for every layout, measured by the caller (the reward evaluation fills it
+        from its own random episodes, as it does the VLM pipelines'); not with ``calibration``.
+        """
         if not mode.from_state:
             kinds = [k for k, v in SCORE_KINDS.items() if v.reads == "state"]
             raise MarvlError(
                 f"reward mode {mode.name!r} does not score the simulator's state (score={mode.score!r}); a "
                 f"StateReward needs a mode whose score reads the state: {kinds}"
             )
+        if calibration is not None and calibrator is not None:
+            raise MarvlError("StateReward takes a calibration file or a calibrator, not both")
         self.mode, self.params, self.progress, self.task = mode, params, progress, task
         self._calibration = calibration
         # one threshold per layout, as the VLM pipeline has (theta is only used on the layout it was measured on)
         self._thresholds: dict[str, tuple[OnlineCalibrator, str]] = {}
+        self._given = calibrator is not None
         self.layout = ""
-        self.calibrator = self._new_calibrator()
-        self.threshold_source = "online"
+        self.calibrator = calibrator if calibrator is not None else self._new_calibrator()
+        self.threshold_source = "given" if self._given else "online"
 
     def _new_calibrator(self) -> OnlineCalibrator:
         return OnlineCalibrator(self.params.calibration_steps, self.params.quantile, self.progress.n_stages)
@@ -81,7 +89,7 @@ class StateReward:
 
     def reset(self, signals: Mapping[str, float], layout: str = "episode") -> dict[str, Any]:
         """Start an episode on ``layout`` (``episode`` or ``fixed:<backend seed>``): its own threshold from now on."""
-        if self.mode.gated and layout != self.layout:
+        if self.mode.gated and layout != self.layout and not self._given:
             if layout not in self._thresholds:
                 self._thresholds[layout] = self._threshold_for(layout)
             self.calibrator, self.threshold_source = self._thresholds[layout]

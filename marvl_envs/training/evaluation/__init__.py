@@ -146,14 +146,16 @@ def evaluate_reward(
 
 
 def _modes_to_score(modes: Sequence[str]) -> list[str]:
-    """``modes`` without repeats or backend-only modes (the reference is scored anyway); refuses non-VLM ones."""
+    """``modes`` without repeats or backend-only modes (the reference is scored anyway); refuses modes with no
+    score (``sparse``): a frame mode is scored on the rendered frames, a state mode on the recorded signals."""
     from marvl_envs.errors import unknown_choice
     from marvl_envs.reward.modes import MODES
 
     modes = [m for m in dict.fromkeys(modes) if not (m in MODES and MODES[m].backend_only)]
+    scored = [k for k, v in MODES.items() if v.uses_vlm or v.from_state]
     for m in modes:
-        if m not in MODES or not MODES[m].uses_vlm:
-            raise unknown_choice("reward mode to evaluate", m, [k for k, v in MODES.items() if v.uses_vlm])
+        if m not in scored:
+            raise unknown_choice("reward mode to evaluate", m, scored)
     return modes
 
 

@@ -255,12 +255,11 @@ class KindCurves:
 def replay_mode(
     reward: CameraReward, mode: str, episodes: dict[str, list[Episode]], kinds: Sequence[str]
 ) -> KindCurves:
-    cam = reward.camera.name
     rollouts = {
-        kind: [reward.curve(mode, ep.sequence(cam), all_scores=kind in ("expert", "hover")) for ep in eps]
+        kind: [reward.curve(mode, reward.inputs(mode, ep), all_scores=kind in ("expert", "hover")) for ep in eps]
         for kind, eps in episodes.items()
     }
-    experts = [ep.sequence(cam) for ep in episodes["expert"]]
+    experts = [reward.inputs(mode, ep) for ep in episodes["expert"]]
     rev = [reward.curve(mode, reversed_sequence(s), fresh=True) for s in experts] if "reversed" in kinds else []
     static = [reward.curve(mode, static_sequence(s), fresh=True) for s in experts] if "static" in kinds else []
     return KindCurves(rollouts, rev, static)

@@ -100,7 +100,7 @@ def evaluate_task(
         steps = params.calibration_steps
         cal = calibration_episodes(env, encoder, cams, steps, calibration_seed, on_step, calibration_episode_steps)
         for c in cameras:
-            rewards[c].calibrate([ep.sequence(c) for ep in cal])
+            rewards[c].calibrate(cal)
 
         # 2. oracle episodes; each evaluated camera also gets a switching schedule starting from itself
         cycles = {c: [c, *[s for s in switch_cameras if s != c]] for c in cameras}
@@ -223,10 +223,10 @@ def _camera_metrics(
     switch_every: int,
     held_out: bool,
 ) -> tuple[dict[str, Any], dict[str, Any]]:
-    cam = reward.camera.name
-    fixed: dict[str, list[Curve]] = {m: [reward.curve(m, ep.sequence(cam)) for ep in oracle] for m in modes}
+    fixed: dict[str, list[Curve]] = {m: [reward.curve(m, reward.inputs(m, ep)) for ep in oracle] for m in modes}
     switched = {
-        m: [reward.curve(m, ep.switched_sequence(cycle, switch_every), fresh=True) for ep in oracle] for m in modes
+        m: [reward.curve(m, reward.switched_inputs(m, ep, cycle, switch_every), fresh=True) for ep in oracle]
+        for m in modes
     }
     out: dict[str, Any] = {
         "held_out": held_out,
@@ -255,7 +255,7 @@ def _camera_metrics(
             if m == reference:
                 values.append(M.range_normalise(ep.dense, low, high))
                 continue
-            cv = reward.curve(m, ep.sequence(cam))
+            cv = reward.curve(m, reward.inputs(m, ep))
             values.append(cv.r_stage if MODES[m].gated else M.range_normalise(cv.r_vlm, low, high))
             theta = reward.theta(m)
             above.append(cv.score > theta[cv.stage] if theta is not None else np.zeros(len(cv.score), bool))
