@@ -18,15 +18,11 @@ from dataclasses import dataclass
 from types import MappingProxyType
 from typing import TYPE_CHECKING, Any
 
-from marvl_envs.errors import MarvlError, unknown_choice
+from marvl_envs.errors import MarvlInputError, MissingBackendError, unknown_choice
 from marvl_envs.specs import RENDER_QUALITIES
 
 if TYPE_CHECKING:
     from marvl_envs.sim.base import SimAdapter
-
-
-class MissingBackendError(MarvlError, ImportError):
-    """A backend's simulator is not installed; the message names the pip extra to install."""
 
 
 @dataclass(frozen=True)
@@ -63,18 +59,18 @@ class Backend:
     def check_options(self, options: SimOptions) -> None:
         """Refuse a make option this backend does not have, before its simulator is imported."""
         if options.observation not in self.observations:
-            raise MarvlError(
+            raise MarvlInputError(
                 f"observation={options.observation!r}: {self.label} observations are {list(self.observations)}"
                 + (f" ({self.observation_hint})" if self.observation_hint else "")
             )
         if options.goal_observation is not None and options.goal_observation not in self.goal_observations:
-            raise MarvlError(
+            raise MarvlInputError(
                 f"goal_observation={options.goal_observation!r} is not offered by {self.label}: valid "
                 f"{list(self.goal_observations)}"
                 + (f"; {self.goal_observation_hint}" if self.goal_observation_hint else "")
             )
         if options.pybullet_renderer is not None and not self.pybullet_renderers:
-            raise MarvlError(
+            raise MarvlInputError(
                 f"pybullet_renderer={options.pybullet_renderer!r} is for PyBullet backends (Panda); {self.label} "
                 "renders with its own renderer (see render_quality)"
             )
@@ -84,7 +80,7 @@ class Backend:
         ignored); None (unset) always passes."""
         if render_quality is not None and not self.render_qualities:
             other = f": choose its renderer with pybullet_renderer {list(self.pybullet_renderers)}"
-            raise MarvlError(
+            raise MarvlInputError(
                 f"render_quality={render_quality!r} is MuJoCo's option; {self.label} does not have it"
                 + (other if self.pybullet_renderers else "")
                 + " (leave render_quality unset)"
@@ -106,7 +102,7 @@ class Backend:
             raise self._missing(top) from exc
         cls = getattr(module, class_name, None)
         if cls is None:
-            raise MarvlError(f"backend {self.name!r}: {module_name} has no adapter class {class_name!r}")
+            raise MarvlInputError(f"backend {self.name!r}: {module_name} has no adapter class {class_name!r}")
         return cls  # type: ignore[no-any-return]
 
     def _missing(self, module: str) -> MissingBackendError:
@@ -301,9 +297,9 @@ def register_backend(entry: Backend) -> None:
 
     Refuses a name already in the table, so a plugin cannot silently replace a built-in backend."""
     if not isinstance(entry, Backend):
-        raise MarvlError(f"register_backend: expected a marvl_envs.backends.Backend, got {type(entry).__name__}")
+        raise MarvlInputError(f"register_backend: expected a marvl_envs.backends.Backend, got {type(entry).__name__}")
     if entry.name in _TABLE:
-        raise MarvlError(f"register_backend: a backend named {entry.name!r} is already in the table")
+        raise MarvlInputError(f"register_backend: a backend named {entry.name!r} is already in the table")
     _TABLE[entry.name] = entry
 
 

@@ -15,7 +15,7 @@ from typing import Any
 
 from tqdm.auto import tqdm
 
-from marvl_envs.errors import MarvlError
+from marvl_envs.errors import MarvlInputError
 from marvl_envs.reward.calibration import default_calibration_path
 from marvl_envs.reward.calibration import find_calibration as find_calibration  # where it was before
 
@@ -23,17 +23,19 @@ from marvl_envs.reward.calibration import find_calibration as find_calibration  
 def check_out_file(path: Path) -> None:
     """Refuse an output path the JSON file cannot be written to, naming what is in the way."""
     if path.is_dir():
-        raise MarvlError(
+        raise MarvlInputError(
             f"--out {path} is a folder; give the path of the JSON file to write, e.g. --out {path / 'calibration.json'}"
         )
     for parent in path.parents:
         if parent.exists():
             if not parent.is_dir():
-                raise MarvlError(
+                raise MarvlInputError(
                     f"--out {path}: {parent} is a file, not a folder; choose a path whose parent folders are folders"
                 )
             if not os.access(parent, os.W_OK | os.X_OK):
-                raise MarvlError(f"--out {path}: the folder {parent} is not writable; choose a folder you can write to")
+                raise MarvlInputError(
+                    f"--out {path}: the folder {parent} is not writable; choose a folder you can write to"
+                )
             return
 
 
@@ -53,9 +55,11 @@ def calibrate(
 
     if steps is not None and (isinstance(steps, bool) or not isinstance(steps, int) or steps < 1):
         # 0 used to fall through to the registry's 10,000 steps: refuse it instead of guessing
-        raise MarvlError(f"steps={steps!r}: calibration needs a whole number of steps >= 1 (default: the registry's)")
+        raise MarvlInputError(
+            f"steps={steps!r}: calibration needs a whole number of steps >= 1 (default: the registry's)"
+        )
     if steps is not None and "calibration_steps" in options:
-        raise MarvlError("calibration_steps is the number of calibration steps: give it once, as steps= (--steps)")
+        raise MarvlInputError("calibration_steps is the number of calibration steps: give it once, as steps= (--steps)")
     if out is not None:
         check_out_file(Path(out))  # before the encoder loads and thousands of steps run
     kwargs: dict[str, Any] = {"calibration_steps": steps} if steps is not None else {}
@@ -64,7 +68,7 @@ def calibrate(
         base: Any = env.unwrapped
         model = getattr(base, "reward_model", None) or getattr(base, "state_reward", None)  # VLM or state modes
         if model is None or not model.mode.gated:
-            raise MarvlError(f"reward mode {reward!r} has no CTS gate to calibrate; use marvl, tdp+cts, ...")
+            raise MarvlInputError(f"reward mode {reward!r} has no CTS gate to calibrate; use marvl, tdp+cts, ...")
         n = model.params.calibration_steps
         env.action_space.seed(seed)
         env.reset(seed=seed)
@@ -79,3 +83,10 @@ def calibrate(
     finally:
         env.close()
     return path
+
+
+__all__ = [
+    "calibrate",
+    "check_out_file",
+    "default_calibration_path",
+]

@@ -129,3 +129,21 @@ def id_backend(env_id: str) -> str:
     task, _ = id_target(env_id)
     reg = registry()
     return reg.suites[reg.tasks[task].suite].backend
+
+
+__all__ = [
+    "ENTRY_POINT",
+    "VECTOR_ENTRY_POINT",
+    "builtin_files",
+    "cache_dir",
+    "data_dir",
+    "env_id",
+    "env_ids",
+    "env_ids_for",
+    "id_backend",
+    "id_target",
+    "is_builtin",
+    "register_builtin",
+    "register_file",
+    "registry",
+]

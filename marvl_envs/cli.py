@@ -14,7 +14,7 @@ from pathlib import Path
 
 from marvl_envs import catalog
 from marvl_envs.backends import PYBULLET_RENDERERS
-from marvl_envs.errors import MarvlError, unknown_choice
+from marvl_envs.errors import MarvlError, MarvlInputError, unknown_choice
 from marvl_envs.specs import RENDER_QUALITIES
 
 
@@ -59,7 +59,7 @@ def cmd_goals(args: argparse.Namespace) -> int:
     from marvl_envs.goals import cache_goals_dir, is_installed
 
     if args.out is not None and is_installed(args.out):
-        raise MarvlError(
+        raise MarvlInputError(
             f"--out {args.out} is inside an installed package: pip owns those files and replaces them at the next "
             f"install; leave --out out to write to {cache_goals_dir()}, where envs look for regenerated goal images"
         )
@@ -90,7 +90,7 @@ def _parse_options(pairs: Sequence[str] | None) -> dict[str, object]:
     for pair in pairs or ():
         key, sep, raw = pair.partition("=")
         if not sep or not key:
-            raise MarvlError(f"--option {pair!r}: expected KEY=VALUE, e.g. --option alpha=0.5")
+            raise MarvlInputError(f"--option {pair!r}: expected KEY=VALUE, e.g. --option alpha=0.5")
         value: object = raw
         for cast in (int, float):
             try:
@@ -115,9 +115,9 @@ def _calibrate_options(pairs: Sequence[str] | None) -> dict[str, object]:
     for key, value in options.items():
         if key in _CALIBRATE_FLAGS:
             flag = _CALIBRATE_FLAGS[key]
-            raise MarvlError(f"--option {key}={value}: {key} has its own flag; use {flag} {value} instead")
+            raise MarvlInputError(f"--option {key}={value}: {key} has its own flag; use {flag} {value} instead")
         if key == "env_id":
-            raise MarvlError(f"--option env_id={value}: give the env id as the first argument instead")
+            raise MarvlInputError(f"--option env_id={value}: give the env id as the first argument instead")
     return options
 
 
@@ -146,7 +146,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     from marvl_envs.policy_eval import evaluate_on_cameras, format_table
 
     if not args.model.is_file():  # SB3 would add ".zip" and fail on "missing.zip.zip" in a traceback
-        raise MarvlError(f"no model file at {args.model}; give the .zip an SB3 model.save() wrote")
+        raise MarvlInputError(f"no model file at {args.model}; give the .zip an SB3 model.save() wrote")
     if args.env_id not in catalog.env_ids():
         raise unknown_choice("env id", args.env_id, catalog.env_ids(), "see `marvl list --ids`")
 
@@ -244,7 +244,7 @@ def cmd_finetune(args: argparse.Namespace) -> int:
     data, collected = args.data, False
     if data is None:
         if not args.smoke:
-            raise MarvlError("--data is required (a folder written by `marvl collect`); or pass --smoke")
+            raise MarvlInputError("--data is required (a folder written by `marvl collect`); or pass --smoke")
         data = out.parent / f"{out.name}-data"  # the smoke run collects its own few images beside the run
         if not (data / "manifest.json").is_file():
             smoke_data = CollectConfig(tasks=("drawer-open", "reach"), images=12, views=3, image_size=64)
@@ -482,3 +482,19 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 if __name__ == "__main__":  # pragma: no cover
     sys.exit(main())
+
+
+__all__ = [
+    "build_parser",
+    "cmd_calibrate",
+    "cmd_collect",
+    "cmd_demo",
+    "cmd_eval_reward",
+    "cmd_evaluate",
+    "cmd_finetune",
+    "cmd_goals",
+    "cmd_list",
+    "cmd_render",
+    "cmd_train_backbone",
+    "main",
+]

@@ -22,6 +22,8 @@ import re
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 
+from marvl_envs.errors import ConditionError
+
 _OPS: dict[str, Callable[[float, float], bool]] = {
     "<=": operator.le,
     ">=": operator.ge,
@@ -30,10 +32,6 @@ _OPS: dict[str, Callable[[float, float], bool]] = {
     "==": operator.eq,
 }
 _CLAUSE = re.compile(r"^\s*([A-Za-z_][A-Za-z0-9_]*)\s*(<=|>=|==|<|>)\s*([-+]?[0-9]*\.?[0-9]+(?:[eE][-+]?[0-9]+)?)\s*$")
-
-
-class ConditionError(ValueError):
-    """A condition string does not follow ``signal op number [and ...]``."""
 
 
 @dataclass(frozen=True)
@@ -86,3 +84,10 @@ class Condition:
 
     def holds(self, signals: Mapping[str, float]) -> bool:
         return all(c.holds(signals) for c in self.clauses)
+
+
+__all__ = [
+    "Clause",
+    "Condition",
+    "ConditionError",
+]

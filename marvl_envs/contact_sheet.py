@@ -36,3 +36,8 @@ def contact_sheet(task_name: str, out: Path, root: Path | None = None) -> Path:
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=80)
     return out
+
+
+__all__ = [
+    "contact_sheet",
+]

@@ -14,7 +14,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from marvl_envs import catalog
-from marvl_envs.errors import MarvlError, unknown_choice
+from marvl_envs.errors import MarvlInputError, unknown_choice
 
 DEMO_MODES = ("clip", "tdp", "marvl")
 
@@ -55,7 +55,7 @@ def _check_out_dir(out_dir: Path) -> None:
     for path in (out_dir, *out_dir.parents):
         if path.exists():
             if not path.is_dir():
-                raise MarvlError(f"--out {out_dir}: {path} is a file, not a folder; choose another output folder")
+                raise MarvlInputError(f"--out {out_dir}: {path} is a file, not a folder; choose another output folder")
             return
 
 
@@ -137,3 +137,10 @@ def run_demo(
     for run in runs.values():
         run["env"].close()
     return {"reward": reward_png, "cameras": cameras_png}
+
+
+__all__ = [
+    "DEMO_MODES",
+    "rollout",
+    "run_demo",
+]

@@ -23,7 +23,7 @@ from gymnasium import spaces
 from marvl_envs import catalog
 from marvl_envs.backends import SimOptions, backend
 from marvl_envs.compose import build_encoder, build_vlm_reward, make_adapter
-from marvl_envs.errors import MarvlError, unknown_choice, unknown_option
+from marvl_envs.errors import MarvlInputError, unknown_choice, unknown_option
 from marvl_envs.registry import REWARD_PARAMS, camera_from_mapping
 from marvl_envs.reward.modes import RewardMode, get_mode, resolve_params
 from marvl_envs.reward.pipeline import StageEmbeddings
@@ -76,11 +76,11 @@ def resolve_layout(goal_observation: str, layout: str | None, layout_seed: Any) 
         raise unknown_choice("layout", layout, LAYOUTS)
     if layout_seed is not None:
         if isinstance(layout_seed, (bool, np.bool_)) or not isinstance(layout_seed, (int, np.integer)):
-            raise MarvlError(f"layout_seed={layout_seed!r}: expected an integer seed (or None)")
+            raise MarvlInputError(f"layout_seed={layout_seed!r}: expected an integer seed (or None)")
         if not 0 <= int(layout_seed) < 2**31 - 1:
-            raise MarvlError(f"layout_seed={layout_seed!r}: expected a seed in [0, 2**31 - 1)")
+            raise MarvlInputError(f"layout_seed={layout_seed!r}: expected a seed in [0, 2**31 - 1)")
         if layout == "episode":
-            raise MarvlError(
+            raise MarvlInputError(
                 f'layout_seed={layout_seed!r} with layout="episode": a new layout is drawn every episode, so there is '
                 'no layout to seed; drop layout_seed, or use layout="fixed"'
             )
@@ -96,14 +96,14 @@ def check_image_size(image_size: Any) -> tuple[int, int] | None:
     hint = f'give (height, width) or one side as whole numbers in {MIN_IMAGE_SIDE}..{MAX_IMAGE_SIDE}, or "auto"'
     sides = [image_size, image_size] if isinstance(image_size, (int, np.integer)) else image_size
     if isinstance(sides, (str, bytes)) or not isinstance(sides, (list, tuple, np.ndarray)) or len(sides) != 2:
-        raise MarvlError(f"{what}: {hint}")
+        raise MarvlInputError(f"{what}: {hint}")
     out = []
     for side in sides:
         # bool is an int subclass and 64.7 would silently truncate: only true integers pass
         if isinstance(side, (bool, np.bool_)) or not isinstance(side, (int, np.integer)):
-            raise MarvlError(f"{what}: {side!r} is not a whole number; {hint}")
+            raise MarvlInputError(f"{what}: {side!r} is not a whole number; {hint}")
         if not MIN_IMAGE_SIDE <= int(side) <= MAX_IMAGE_SIDE:
-            raise MarvlError(f"{what}: {int(side)} is outside {MIN_IMAGE_SIDE}..{MAX_IMAGE_SIDE}; {hint}")
+            raise MarvlInputError(f"{what}: {int(side)} is outside {MIN_IMAGE_SIDE}..{MAX_IMAGE_SIDE}; {hint}")
         out.append(int(side))
     return out[0], out[1]
 
@@ -272,7 +272,7 @@ class MarvlEnv(gym.Env):
         self.task_spec = reg.tasks[task]
         suite = reg.suites[self.task_spec.suite]
         if id_camera is not None and camera != id_camera:  # the id names a camera, so must the option
-            raise MarvlError(
+            raise MarvlInputError(
                 f"camera={camera!r} conflicts with the env id's camera {id_camera!r}: pass camera=... to the "
                 f"default-camera id MARVL-{task}-v0, or use the id of the camera you want"
             )
@@ -351,12 +351,12 @@ class MarvlEnv(gym.Env):
             spec = camera_from_mapping(suite, "inline", dict(camera), "gym.make(camera=...)")
             entry = backend(reg.suites[suite].backend)
             if spec.kind not in entry.camera_kinds:
-                raise MarvlError(
+                raise MarvlInputError(
                     f"camera={dict(camera)!r}: a {spec.kind!r} pose does not exist for {entry.name}; give "
                     + entry.pose_keys
                 )
             return spec
-        raise MarvlError(f"camera: expected a camera name or a pose dict, got {type(camera).__name__}")
+        raise MarvlInputError(f"camera: expected a camera name or a pose dict, got {type(camera).__name__}")
 
     def _layout_key(self) -> str:
         """What the frames' layouts are, for the calibration key: ``episode``, ``fixed:<seed>`` or ``fixed`` (a
@@ -422,7 +422,9 @@ class MarvlEnv(gym.Env):
         instruction for single-stage modes), ``goals`` (K, D) (the goal images, this episode's for
         ``goal_mode="episode"``) and ``baseline`` (D,); copies, so a learner cannot change the env's reward."""
         if self.reward_model is None:
-            raise MarvlError(f"reward={self.mode.name!r} encodes nothing: stage embeddings exist for VLM modes only")
+            raise MarvlInputError(
+                f"reward={self.mode.name!r} encodes nothing: stage embeddings exist for VLM modes only"
+            )
         emb = self.reward_model.pipeline.emb
         return StageEmbeddings(texts=emb.texts.copy(), goals=emb.goals.copy(), baseline=emb.baseline.copy())
 
@@ -488,32 +490,34 @@ class MarvlEnv(gym.Env):
         try:
             raw = np.asarray(action)
         except (TypeError, ValueError) as e:  # ragged lists and the like
-            raise MarvlError(f"action {action!r:.200}: not an array of numbers ({e})") from None
+            raise MarvlInputError(f"action {action!r:.200}: not an array of numbers ({e})") from None
         # bools, strings, complex numbers and objects (a dict) would cast silently or fail deep in numpy
         if raw.dtype.kind not in "iuf":
-            raise MarvlError(
+            raise MarvlInputError(
                 f"action {action!r:.200} has dtype {raw.dtype} ({type(action).__name__}); expected real numbers, "
                 f"e.g. a float32 array of shape {self.action_space.shape}"
             )
         if raw.shape != self.action_space.shape:
-            raise MarvlError(f"action has shape {raw.shape}; expected {self.action_space.shape}")
+            raise MarvlInputError(f"action has shape {raw.shape}; expected {self.action_space.shape}")
         wide = raw.astype(np.float64)  # checked before the float32 cast, which turns 1e40 into inf
         bad = ~np.isfinite(wide)
         if bad.any():
-            raise MarvlError(
+            raise MarvlInputError(
                 f"action has non-finite entries at indices {np.flatnonzero(bad).tolist()} ({wide.tolist()}); "
                 "a NaN/inf action usually means the policy diverged"
             )
         huge = np.abs(wide) > np.finfo(np.float32).max
         if huge.any():
-            raise MarvlError(
+            raise MarvlInputError(
                 f"action has entries beyond float32's range at indices {np.flatnonzero(huge).tolist()} "
                 f"({wide.tolist()}); a policy that far out has usually diverged"
             )
         action = wide.astype(np.float32)
         low, high = self.action_space.low, self.action_space.high
         if self.invalid_action == "raise" and ((action < low) | (action > high)).any():
-            raise MarvlError(f"action {action.tolist()} is outside the action space [{low.tolist()}, {high.tolist()}]")
+            raise MarvlInputError(
+                f"action {action.tolist()} is outside the action space [{low.tolist()}, {high.tolist()}]"
+            )
         return np.clip(action, low, high)
 
     def render(self) -> np.ndarray | None:
@@ -556,9 +560,9 @@ class MarvlEnv(gym.Env):
 
 def check_info_embedding(info_embedding: Any, mode: RewardMode) -> bool:
     if not isinstance(info_embedding, (bool, np.bool_)):
-        raise MarvlError(f"info_embedding={info_embedding!r}: expected True or False")
+        raise MarvlInputError(f"info_embedding={info_embedding!r}: expected True or False")
     if info_embedding and not mode.uses_vlm:
-        raise MarvlError(
+        raise MarvlInputError(
             f"info_embedding=True needs a reward mode that encodes frames; reward={mode.name!r} encodes none "
             "(use e.g. reward='marvl', or a VLM mode with rho=0 to train on the task reward alone)"
         )
@@ -583,9 +587,11 @@ def _check_options(
     if goal_mode is not None and goal_mode not in GOAL_MODES:
         raise unknown_choice("goal_mode", goal_mode, GOAL_MODES)
     if not isinstance(terminate_on_success, (bool, np.bool_)):  # bool("no") is True
-        raise MarvlError(f"terminate_on_success={terminate_on_success!r}: expected True or False")
+        raise MarvlInputError(f"terminate_on_success={terminate_on_success!r}: expected True or False")
     if calibration is not None and not isinstance(calibration, (str, os.PathLike)):
-        raise MarvlError(f'calibration={calibration!r}: expected the path of a `marvl calibrate` file, "auto" or None')
+        raise MarvlInputError(
+            f'calibration={calibration!r}: expected the path of a `marvl calibrate` file, "auto" or None'
+        )
 
 
 def _check_reward_params(reward_params: Mapping[str, Any]) -> None:

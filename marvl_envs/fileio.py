@@ -28,3 +28,8 @@ def atomic_write(path: Path, data: bytes, mode: int = 0o644) -> None:
             os.fsync(dfd)
         finally:
             os.close(dfd)
+
+
+__all__ = [
+    "atomic_write",
+]

@@ -58,3 +58,8 @@ def generate(
         finally:
             adapter.close()
     return written
+
+
+__all__ = [
+    "generate",
+]

@@ -32,7 +32,7 @@ import numpy as np
 
 from marvl_envs import catalog
 from marvl_envs.digest import sha256_image
-from marvl_envs.errors import MarvlError
+from marvl_envs.errors import GoalError
 from marvl_envs.fileio import atomic_write
 from marvl_envs.specs import CameraSpec, TaskSpec
 
@@ -40,10 +40,6 @@ MANIFEST = "manifest.json"
 FRAMES = "frames.webp"  # a set's frames, start first, stacked top to bottom
 # consecutive stage boundaries closer than this many steps would give near-identical goal images
 MIN_STAGE_GAP = 3
-
-
-class GoalError(MarvlError):
-    """Goal images are missing, unreadable, stale, or an oracle could not reach a stage."""
 
 
 @dataclass(frozen=True)
@@ -291,3 +287,26 @@ def write_goal_set(
     }
     atomic_write(folder / MANIFEST, (json.dumps(manifest, indent=2) + "\n").encode())
     return folder
+
+
+__all__ = [
+    "FRAMES",
+    "MANIFEST",
+    "MIN_STAGE_GAP",
+    "GoalError",
+    "GoalFrames",
+    "cache_goals_dir",
+    "default_goals_root",
+    "frames_bytes",
+    "goals_dir",
+    "goals_root_for",
+    "image_sha256",
+    "is_installed",
+    "load_fixed_goals",
+    "oracle_goal_frames",
+    "png_bytes",
+    "read_frames",
+    "read_png",
+    "regenerate_hint",
+    "write_goal_set",
+]

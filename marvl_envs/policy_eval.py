@@ -17,7 +17,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from marvl_envs import catalog
-from marvl_envs.errors import MarvlError
+from marvl_envs.errors import MarvlInputError
 from marvl_envs.reward.modes import get_mode
 
 
@@ -30,7 +30,7 @@ def load_sb3_model(path: Path) -> Any:
             return algo.load(str(path), device="cpu")
         except Exception as exc:  # wrong algorithm class for this zip: try the next one
             errors.append(f"{algo.__name__}: {exc}")
-    raise MarvlError(f"{path}: not an SB3 SAC/TD3/PPO model ({'; '.join(errors)})")
+    raise MarvlInputError(f"{path}: not an SB3 SAC/TD3/PPO model ({'; '.join(errors)})")
 
 
 def evaluate_on_cameras(
@@ -114,3 +114,11 @@ def write_report(results: dict[str, dict[str, float]], env_id: str, model_path: 
     fig.suptitle(f"{env_id}: policy {model_path.name} on every camera")
     fig.tight_layout()
     fig.savefig(out_dir / "camera_eval.png", dpi=90)
+
+
+__all__ = [
+    "evaluate_on_cameras",
+    "format_table",
+    "load_sb3_model",
+    "write_report",
+]

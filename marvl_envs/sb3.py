@@ -122,3 +122,10 @@ def make_sb3_vec_env(
     if monitor:
         venv = VecMonitor(venv, info_keywords=("is_success",))
     return venv
+
+
+__all__ = [
+    "MarvlBatchedVecEnv",
+    "MarvlWorkerVecEnv",
+    "make_sb3_vec_env",
+]

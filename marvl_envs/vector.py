@@ -273,3 +273,12 @@ def make_vector_env(num_envs: int = 1, num_workers: int = 0, **kwargs: Any) -> M
     if num_workers == 0:
         return MarvlVectorEnv(num_envs=num_envs, **kwargs)
     return MarvlWorkerVectorEnv(num_envs=num_envs, num_workers=num_workers, **kwargs)
+
+
+__all__ = [
+    "MarvlVectorEnv",
+    "MarvlWorkerVectorEnv",
+    "make_vector_env",
+    "share_calibrator",
+    "single_env_spec",
+]

@@ -38,17 +38,13 @@ from typing import Any, NoReturn
 import numpy as np
 
 from marvl_envs.env import MarvlEnv, SimStep
-from marvl_envs.errors import MarvlError
+from marvl_envs.errors import MarvlInputError, RenderWorkerError
 from marvl_envs.sim.base import SimAdapter
 from marvl_envs.specs import CameraSpec
 
 START_METHODS = ("forkserver", "spawn")  # never fork: see the module docstring
 REPLY_TIMEOUT_S = 600.0  # a worker that answers nothing this long is stuck (one step is ~10-100 ms)
 PARENT_CHECK_S = 2.0  # how often an idle worker checks that the main process still exists
-
-
-class RenderWorkerError(MarvlError):
-    """A render worker died, raised, or stopped answering; the vector env cannot continue."""
 
 
 @dataclass(frozen=True)
@@ -130,7 +126,7 @@ class _WorkerState:
 
         task = catalog.registry().tasks.get(spec.task)
         if task is None:
-            raise MarvlError(
+            raise MarvlInputError(
                 f"task {spec.task!r} is not in the built-in registry a render worker reads; tasks added with "
                 "register_file() need num_workers=0"
             )
@@ -202,13 +198,15 @@ def _attach_shared_memory(name: str) -> shared_memory.SharedMemory:
 
 # --- the main process side --------------------------------------------------------------------------------------
 def check_num_workers(num_workers: object) -> int:
-    """``num_workers`` as an int >= 0, or a :class:`MarvlError` naming the option and its valid values."""
+    """``num_workers`` as an int >= 0, or a :class:`MarvlInputError` naming the option and its valid values."""
     valid = "0 (every sub-env in this process) or 1..num_envs (that many render worker processes)"
     # bool is an int subclass: without this, num_workers=True would quietly mean one worker
     if isinstance(num_workers, bool) or not isinstance(num_workers, int | np.integer):
-        raise MarvlError(f"num_workers must be an integer, {valid}; got {num_workers!r} ({type(num_workers).__name__})")
+        raise MarvlInputError(
+            f"num_workers must be an integer, {valid}; got {num_workers!r} ({type(num_workers).__name__})"
+        )
     if num_workers < 0:
-        raise MarvlError(f"num_workers must be {valid}; got {num_workers}")
+        raise MarvlInputError(f"num_workers must be {valid}; got {num_workers}")
     return int(num_workers)
 
 
@@ -270,9 +268,11 @@ class WorkerPool:
     def __init__(self, num_envs: int, num_workers: int, reply_timeout_s: float = REPLY_TIMEOUT_S) -> None:
         num_workers = check_num_workers(num_workers)
         if num_workers < 1:
-            raise MarvlError(f"num_workers must be >= 1 for render workers, got {num_workers}")
+            raise MarvlInputError(f"num_workers must be >= 1 for render workers, got {num_workers}")
         if num_workers > num_envs:
-            raise MarvlError(f"num_workers={num_workers} is more than num_envs={num_envs}; each worker needs a sub-env")
+            raise MarvlInputError(
+                f"num_workers={num_workers} is more than num_envs={num_envs}; each worker needs a sub-env"
+            )
         self.num_envs, self.num_workers, self.reply_timeout_s = num_envs, num_workers, reply_timeout_s
         self.slots = [list(map(int, block)) for block in np.array_split(np.arange(num_envs), num_workers)]
         self.owner = {slot: k for k, block in enumerate(self.slots) for slot in block}
@@ -323,7 +323,7 @@ class WorkerPool:
         """Build every worker's adapters (once, for the first sub-env's spec; all sub-envs share it)."""
         if self.spec is not None:
             if spec != self.spec:
-                raise MarvlError(f"render workers serve one sub-env spec; got {spec} after {self.spec}")
+                raise MarvlInputError(f"render workers serve one sub-env spec; got {spec} after {self.spec}")
             assert self.info is not None
             return self.info
         height, width = spec.image_size
@@ -491,11 +491,11 @@ class RemoteSim(SimAdapter):
 
     def render(self, camera: CameraSpec | None = None) -> np.ndarray:
         if camera is not None and camera != self.spec.camera:
-            raise MarvlError("a render worker renders its env's own camera only; use num_workers=0 for others")
+            raise MarvlInputError("a render worker renders its env's own camera only; use num_workers=0 for others")
         return self.pool.render(self.slot)
 
-    def _in_worker(self, what: str) -> MarvlError:
-        return MarvlError(f"{what}: the simulator runs in a render worker; use num_workers=0 for it")
+    def _in_worker(self, what: str) -> MarvlInputError:
+        return MarvlInputError(f"{what}: the simulator runs in a render worker; use num_workers=0 for it")
 
     def signals(self) -> dict[str, float]:
         raise self._in_worker("signals()")
@@ -553,7 +553,7 @@ class WorkerSubEnv(MarvlEnv):
             model.close()
 
     def __getstate__(self) -> dict[str, Any]:
-        raise MarvlError("a sub-env of a vector env with render workers does not pickle; use num_workers=0")
+        raise MarvlInputError("a sub-env of a vector env with render workers does not pickle; use num_workers=0")
 
 
 def make_worker_envs(pool: WorkerPool, env_kwargs: dict[str, Any]) -> list[WorkerSubEnv]:

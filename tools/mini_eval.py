@@ -157,11 +157,11 @@ def evaluate(encoder: Any, task_name: str, data: dict, cameras: list[str], thres
 
 
 def make_encoder(spec: str) -> Any:
-    from marvl_envs.encoders import BackboneError, get_encoder
+    from marvl_envs.encoders import BackboneError, BackboneUnavailable, get_encoder
 
     try:
         return get_encoder(spec, device="cpu")
-    except BackboneError:
+    except (BackboneError, BackboneUnavailable):  # BackboneUnavailable is no BackboneError since issue 33
         if not spec.startswith("mini:"):
             raise
         # spec parsers without optional kind arguments reject 'mini:<dir>'; build it directly

@@ -15,19 +15,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from marvl_envs.errors import MarvlError
+from marvl_envs.errors import BackboneError, BackboneUnavailable
 
 PRECISIONS = ("fp32", "bf16", "fp16")
 RUNTIMES = ("torch", "openvino")  # what runs an openclip image tower (docs/site/performance.md, "Encoders")
 ENV_RUNTIME = "MARVL_RUNTIME"  # the runtime when none is passed
-
-
-class BackboneError(MarvlError):
-    """A backbone spec is malformed or names something that does not exist."""
-
-
-class BackboneUnavailable(BackboneError):
-    """A valid backbone whose weights cannot be obtained here (offline, missing file)."""
 
 
 @dataclass(frozen=True)
@@ -191,3 +183,18 @@ class Encoder(ABC):
     def __repr__(self) -> str:
         fields = f"spec={self.spec!r}, embed_dim={self.embed_dim}, device={self.device!r}, precision={self.precision!r}"
         return f"{type(self).__name__}({fields})"
+
+
+__all__ = [
+    "ENV_RUNTIME",
+    "PRECISIONS",
+    "RUNTIMES",
+    "BackboneError",
+    "BackboneUnavailable",
+    "Encoder",
+    "TextCacheInfo",
+    "as_image_batch",
+    "check_precision",
+    "check_runtime",
+    "l2_normalize",
+]

@@ -134,3 +134,15 @@ register_backbone_kind(
     build_finetuned_encoder,
     forms=("finetuned:<dir>  (the scene encoder of a `marvl finetune` run, with its base backbone's text tower)",),
 )
+
+
+__all__ = [
+    "CHECKSUM_KEY",
+    "CONFIG_FILE",
+    "FORMAT",
+    "WEIGHTS_FILE",
+    "FinetunedEncoder",
+    "build_finetuned_encoder",
+    "config_sha256",
+    "read_finetuned_dir",
+]

@@ -117,3 +117,13 @@ def _transform_stat(encoder: Any, which: str) -> tuple[float, ...]:
 def frames_to_input(frames: Any, size: int) -> torch.Tensor:
     """uint8 (N, H, W, 3) frames -> float (N, 3, size, size) in [0, 1]: one resize for training and inference."""
     return resize_frames(frames, size)
+
+
+__all__ = [
+    "TAIL_BLOCKS",
+    "ClipVisualTower",
+    "MiniTower",
+    "TowerInfo",
+    "frames_to_input",
+    "image_tower",
+]

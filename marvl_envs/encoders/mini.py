@@ -237,3 +237,20 @@ register_backbone_kind(
         "mini[:<weights-dir>]  (a folder written by `marvl train-backbone`)",
     ),
 )
+
+
+__all__ = [
+    "CONFIG_FILE",
+    "INSTALL_HINT",
+    "TEXT_PACKAGE",
+    "WEIGHTS_FILE",
+    "MiniEncoder",
+    "build_mini_encoder",
+    "build_mini_v2_encoder",
+    "encode_texts_minilm",
+    "file_sha256",
+    "load_text_model",
+    "read_weights_dir",
+    "reward_key_of",
+    "shipped_weights_dir",
+]

@@ -70,3 +70,10 @@ class MiniImageTower(nn.Module):
 def check_arch(arch: dict[str, Any], required: Sequence[str] = tuple(DEFAULT_ARCH)) -> list[str]:
     """Names of required architecture keys that ``arch`` lacks (empty when complete)."""
     return [k for k in required if k not in arch]
+
+
+__all__ = [
+    "DEFAULT_ARCH",
+    "MiniImageTower",
+    "check_arch",
+]

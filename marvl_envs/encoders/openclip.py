@@ -385,3 +385,15 @@ def build_openclip_encoder(
         precision=precision,
         runtime=runtime,
     )
+
+
+__all__ = [
+    "MODEL_CONFIGS_DIR",
+    "PROBE_TIMEOUT_S",
+    "RANDOM_SEED",
+    "OpenClipEncoder",
+    "OpenVinoImageTower",
+    "add_model_configs",
+    "build_openclip_encoder",
+    "load_openclip",
+]

@@ -39,3 +39,10 @@ def resize_frames(frames: np.ndarray | torch.Tensor, size: int) -> torch.Tensor:
 def resize_to_uint8(frames: np.ndarray, size: int) -> np.ndarray:
     """What the data collector stores: the tower's input as uint8 (N, size, size, 3)."""
     return resize_uint8(frames, size).permute(0, 2, 3, 1).contiguous().numpy()
+
+
+__all__ = [
+    "resize_frames",
+    "resize_to_uint8",
+    "resize_uint8",
+]

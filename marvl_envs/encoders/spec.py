@@ -286,3 +286,18 @@ def clear_encoder_cache() -> None:
     with _CACHE_LOCK:
         _CACHE.clear()
         _BUILD_LOCKS.clear()
+
+
+__all__ = [
+    "DEFAULT_BACKBONE",
+    "ENV_BACKBONE",
+    "ENV_PRECISION",
+    "RUNTIME_KINDS",
+    "BackboneSpec",
+    "Factory",
+    "clear_encoder_cache",
+    "get_encoder",
+    "parse_backbone",
+    "register_backbone_kind",
+    "resolve_backbone",
+]

@@ -35,3 +35,12 @@ def build_tiny_encoder(
 ) -> TinyRandomEncoder:
     """Factory for the ``tiny-random`` kind."""
     return TinyRandomEncoder(device=device, precision=precision, runtime=runtime)
+
+
+__all__ = [
+    "TINY_ARCH",
+    "TINY_SEED",
+    "TINY_SPEC",
+    "TinyRandomEncoder",
+    "build_tiny_encoder",
+]

@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from marvl_envs.errors import MarvlError
+from marvl_envs.errors import MarvlInputError
 
 from .base import Encoder
 
@@ -39,7 +39,7 @@ def encoder_threads_from_env() -> int | None:
     if raw.lower() == "torch":
         return None
     if not raw.isdigit() or int(raw) < 1:
-        raise MarvlError(
+        raise MarvlInputError(
             f"{ENV_ENCODER_THREADS}={raw!r}: expected a whole number of threads >= 1, or 'torch' to use torch's "
             "own thread count"
         )
@@ -95,3 +95,11 @@ class TorchEncoder(Encoder):
         with self._inference():
             feats = forward(x)
         return feats.float().cpu().numpy()
+
+
+__all__ = [
+    "DEFAULT_ENCODER_THREADS",
+    "ENV_ENCODER_THREADS",
+    "TorchEncoder",
+    "encoder_threads_from_env",
+]

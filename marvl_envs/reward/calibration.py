@@ -29,29 +29,13 @@ from typing import Any
 import numpy as np
 
 from marvl_envs.digest import canonical_json, sha256_json
-from marvl_envs.errors import MarvlError
+from marvl_envs.errors import CalibrationCorrupt, CalibrationError, CalibrationNotFound, CalibrationStale
 from marvl_envs.fileio import atomic_write
 from marvl_envs.paths import cache_dir
 
 FORMAT, VERSION = "marvl-calibration", 1
 ParamValue = bool | int | float | str
 PathArg = str | os.PathLike
-
-
-class CalibrationError(MarvlError):
-    """Base class: a calibration file cannot be used."""
-
-
-class CalibrationNotFound(CalibrationError):
-    """No file at the path."""
-
-
-class CalibrationCorrupt(CalibrationError):
-    """Unreadable, wrong format/version, checksum mismatch or invalid theta."""
-
-
-class CalibrationStale(CalibrationError):
-    """Valid file, but computed for a different key (task, camera, backbone, params...)."""
 
 
 def _canonical(obj: Any) -> str:
@@ -258,3 +242,21 @@ def find_calibration(key: CalibrationKey) -> Path | None:
             stacklevel=4,
         )
     return None
+
+
+__all__ = [
+    "FORMAT",
+    "VERSION",
+    "CalibrationCorrupt",
+    "CalibrationError",
+    "CalibrationKey",
+    "CalibrationNotFound",
+    "CalibrationStale",
+    "ParamValue",
+    "PathArg",
+    "default_calibration_path",
+    "find_calibration",
+    "load_calibration",
+    "read_calibration",
+    "save_calibration",
+]

@@ -139,3 +139,10 @@ class OnlineCalibrator:
             for row in rows:
                 fresh.add(row)
         self.__dict__.update(fresh.__dict__)
+
+
+__all__ = [
+    "OnlineCalibrator",
+    "cts_gate",
+    "cts_threshold",
+]

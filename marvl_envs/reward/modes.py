@@ -41,7 +41,7 @@ from typing import Any
 
 import numpy as np
 
-from marvl_envs.errors import MarvlError, UnknownChoiceError, unknown_choice
+from marvl_envs.errors import MarvlInputError, UnknownChoiceError, unknown_choice
 from marvl_envs.reward.projection import StageScore, cosine_stage_score, tdp_stage_score, vlmrm_stage_score
 
 READS = ("frame", "state")  # what a score kind reads: the encoder's embedding of the frame, or the simulator's state
@@ -67,7 +67,7 @@ class ScoreKind:
         if self.reads not in READS:
             raise unknown_choice(f"score kind {self.name!r}: reads", self.reads, READS)
         if (self.function is not None) != (self.reads == "frame"):
-            raise MarvlError(f"score kind {self.name!r}: a frame score has a function, a state score none")
+            raise MarvlInputError(f"score kind {self.name!r}: a frame score has a function, a state score none")
 
 
 # The closed set of scores. A new kind is a function in reward/projection.py (pure numpy, with a doctest; a frame
@@ -126,7 +126,7 @@ class RewardMode:
 
     def __post_init__(self) -> None:
         if not isinstance(self.name, str) or not _NAME.fullmatch(self.name):
-            raise MarvlError(
+            raise MarvlInputError(
                 f"reward mode name {self.name!r}: expected letters, digits and + . _ - (starting with a letter or a "
                 "digit), as gym.make(reward=...) takes it"
             )
@@ -137,20 +137,22 @@ class RewardMode:
             )
         for flag in ("multi_stage", "gated", "backend_reward"):
             if not isinstance(getattr(self, flag), bool):
-                raise MarvlError(f"reward mode {self.name!r}: {flag}={getattr(self, flag)!r}: expected True or False")
+                raise MarvlInputError(
+                    f"reward mode {self.name!r}: {flag}={getattr(self, flag)!r}: expected True or False"
+                )
         for flag in ("multi_stage", "gated"):
             if getattr(self, flag) and self.score is None:
-                raise MarvlError(
+                raise MarvlInputError(
                     f"reward mode {self.name!r}: {flag}=True needs a score to apply to (score=None adds no shaping "
                     f"term); choose a score kind: {', '.join(SCORE_KINDS)}"
                 )
         kind = self.score_kind
         if kind is not None and not kind.single_stage and not self.multi_stage:
-            raise MarvlError(
+            raise MarvlInputError(
                 f"reward mode {self.name!r}: score {self.score!r} follows every stage of the task; set multi_stage=True"
             )
         if not isinstance(self.description, str):
-            raise MarvlError(f"reward mode {self.name!r}: description must be a string")
+            raise MarvlInputError(f"reward mode {self.name!r}: description must be a string")
 
     @property
     def score_kind(self) -> ScoreKind | None:
@@ -234,9 +236,9 @@ def register_reward_mode(mode: RewardMode) -> RewardMode:
         ...                           description="the backend's dense reward + rho * MARVL's"))  # doctest: +SKIP
     """
     if not isinstance(mode, RewardMode):
-        raise MarvlError(f"register_reward_mode: expected a marvl_envs.RewardMode, got {type(mode).__name__}")
+        raise MarvlInputError(f"register_reward_mode: expected a marvl_envs.RewardMode, got {type(mode).__name__}")
     if mode.name in _TABLE:
-        raise MarvlError(f"register_reward_mode: a reward mode named {mode.name!r} is already in the table")
+        raise MarvlInputError(f"register_reward_mode: a reward mode named {mode.name!r} is already in the table")
     _TABLE[mode.name] = mode
     return mode
 
@@ -286,7 +288,7 @@ class RewardParams:
         }
         for name, ok in checks.items():
             if not ok:
-                raise MarvlError(f"reward parameter {name}={getattr(self, name)!r}: expected {expected[name]}")
+                raise MarvlInputError(f"reward parameter {name}={getattr(self, name)!r}: expected {expected[name]}")
 
     def as_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -317,7 +319,7 @@ def _param_number(key: str, value: Any) -> int | float:
     if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real):
         kind = "an integer" if key in INT_PARAMS else "a number (int or float)"
         got = "a bool" if isinstance(value, (bool, np.bool_)) else f"{type(value).__name__} {value!r}"
-        raise MarvlError(f"reward parameter {key}={value!r}: expected {kind}, got {got}")
+        raise MarvlInputError(f"reward parameter {key}={value!r}: expected {kind}, got {got}")
     if key not in INT_PARAMS:
         return float(value)
     if isinstance(value, numbers.Integral):

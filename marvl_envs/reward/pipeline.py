@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from marvl_envs.errors import MarvlError
+from marvl_envs.errors import MarvlInputError
 from marvl_envs.reward.gating import OnlineCalibrator, cts_gate
 from marvl_envs.reward.modes import SCORE_KINDS, RewardMode, RewardParams
 from marvl_envs.reward.projection import StageScore, cosine
@@ -67,7 +67,7 @@ class RewardPipeline:
     ) -> None:
         kind = mode.score_kind
         if kind is None or kind.function is None:
-            raise MarvlError(
+            raise MarvlInputError(
                 f"reward mode {mode.name!r} scores no frame (score={mode.score!r}); a RewardPipeline needs a mode "
                 f"whose score reads the frame: {[k for k, v in SCORE_KINDS.items() if v.function is not None]}"
             )
@@ -148,3 +148,9 @@ class RewardPipeline:
             "theta": None if theta is None else float(theta[stage_before]),
             "calibrating": calibrating,
         }
+
+
+__all__ = [
+    "RewardPipeline",
+    "StageEmbeddings",
+]

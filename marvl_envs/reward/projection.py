@@ -179,3 +179,20 @@ def progress_coordinate(e_obs: ArrayLike, e_start: ArrayLike, e_goal: ArrayLike)
     n = float(_norm(d))
     u = d / n
     return _scalar_or_array((rel @ u) / n)
+
+
+__all__ = [
+    "DEGENERATE_RTOL",
+    "Score",
+    "StageScore",
+    "cosine",
+    "cosine_stage_score",
+    "progress_coordinate",
+    "project_image",
+    "project_onto_direction",
+    "project_text",
+    "tdp_score",
+    "tdp_stage_score",
+    "vlmrm_score",
+    "vlmrm_stage_score",
+]

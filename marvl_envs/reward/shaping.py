@@ -28,7 +28,7 @@ import math
 import numbers
 from dataclasses import dataclass
 
-from marvl_envs.errors import MarvlError, unknown_choice
+from marvl_envs.errors import MarvlInputError, unknown_choice
 from marvl_envs.reward.modes import RewardMode
 
 TASK_REWARDS = ("success", "success-1")
@@ -60,17 +60,19 @@ class Shaping:
             raise unknown_choice("shaping", name, SHAPINGS)
         if name == "absolute":
             if gamma is not None:
-                raise MarvlError(f'gamma={gamma!r} is used only with shaping="potential"; drop it, or add that')
+                raise MarvlInputError(f'gamma={gamma!r} is used only with shaping="potential"; drop it, or add that')
             return cls()
         if not mode.shaped:
-            raise MarvlError(f'shaping="potential" needs a shaped reward mode; reward={mode.name!r} adds no shaping')
+            raise MarvlInputError(
+                f'shaping="potential" needs a shaped reward mode; reward={mode.name!r} adds no shaping'
+            )
         if isinstance(gamma, bool) or not isinstance(gamma, numbers.Real) or not 0.0 < float(gamma) <= 1.0:
-            raise MarvlError(
+            raise MarvlInputError(
                 f'shaping="potential" needs gamma=<the learner\'s discount> in (0, 1] (SB3/sbx SAC: 0.99), got '
                 f"{gamma!r}: the shaping leaves the optimal policy unchanged only with the learner's own gamma"
             )
         if not math.isfinite(float(gamma)):
-            raise MarvlError(f"gamma={gamma!r}: expected a finite number in (0, 1]")
+            raise MarvlInputError(f"gamma={gamma!r}: expected a finite number in (0, 1]")
         return cls(name, float(gamma))
 
     def term(self, previous: float, now: float, terminated: bool) -> float:

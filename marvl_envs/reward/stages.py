@@ -75,3 +75,9 @@ def staged_reward(stage: int, n_stages: int, r_stage: float) -> float:
     if int(stage) != stage or not 0 <= stage < n_stages:
         raise ValueError(f"stage must be an integer in [0, {n_stages - 1}], got {stage!r}")
     return (float(stage) + float(r_stage)) / float(n_stages)
+
+
+__all__ = [
+    "StageTracker",
+    "staged_reward",
+]

@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from marvl_envs.digest import short_digest
-from marvl_envs.errors import MarvlError
+from marvl_envs.errors import MarvlInputError
 from marvl_envs.progress import StageProgress, TaskProgress
 from marvl_envs.reward.calibration import CalibrationKey, find_calibration, load_calibration
 from marvl_envs.reward.gating import OnlineCalibrator, cts_gate
@@ -62,12 +62,12 @@ class StateReward:
         """
         if not mode.from_state:
             kinds = [k for k, v in SCORE_KINDS.items() if v.reads == "state"]
-            raise MarvlError(
+            raise MarvlInputError(
                 f"reward mode {mode.name!r} does not score the simulator's state (score={mode.score!r}); a "
                 f"StateReward needs a mode whose score reads the state: {kinds}"
             )
         if calibration is not None and calibrator is not None:
-            raise MarvlError("StateReward takes a calibration file or a calibrator, not both")
+            raise MarvlInputError("StateReward takes a calibration file or a calibrator, not both")
         self.mode, self.params, self.progress, self.task = mode, params, progress, task
         self._calibration = calibration
         # one threshold per layout, as the VLM pipeline has (theta is only used on the layout it was measured on)

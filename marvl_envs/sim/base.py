@@ -159,3 +159,13 @@ def rotate_upright(frame: np.ndarray, degrees: int) -> np.ndarray:
     if degrees % 360 == 0:
         return frame
     return np.ascontiguousarray(np.rot90(frame, k=(degrees // 90) % 4))
+
+
+__all__ = [
+    "OBSERVATION_FORMS",
+    "BackendAdapter",
+    "SimAdapter",
+    "format_goal_observation",
+    "goal_observation_space",
+    "rotate_upright",
+]

@@ -114,3 +114,12 @@ def random_pose(
     if "orbit" in camera_kinds:
         return random_orbit_pose(rng, suite)
     raise ValueError(f"suite {suite!r}: its backend has no free camera kind to sample (kinds {list(camera_kinds)})")
+
+
+__all__ = [
+    "HELD_OUT_FORWARD",
+    "random_mujoco_pose",
+    "random_orbit_pose",
+    "random_pose",
+    "random_pose_near",
+]

@@ -105,3 +105,8 @@ class FetchAdapter(GoalConditionedAdapter, MujocoAdapter):
         self._obs = {k: v.copy() for k, v in state["obs"].items()}
         self._init_obs = {k: v.copy() for k, v in state["init_obs"].items()}
         self._info, self._steps = dict(state["info"]), state["steps"]
+
+
+__all__ = [
+    "FetchAdapter",
+]

@@ -257,3 +257,14 @@ if __name__ == "__main__":
     for name in sys.argv[1:] or FETCH_TASKS:
         wins, lost = measure(name)
         print(f"{name}: {wins}/20 (failed seeds {lost})", flush=True)
+
+
+__all__ = [
+    "BLOCKED",
+    "MEASURED_SUCCESS",
+    "FetchOracle",
+    "View",
+    "fetch_signals",
+    "make_fetch_oracle",
+    "measure",
+]

@@ -86,3 +86,8 @@ class GoalConditionedAdapter(BackendAdapter):
 
     def is_success(self, info: dict[str, Any]) -> bool:
         return bool(info.get("is_success", False))
+
+
+__all__ = [
+    "GoalConditionedAdapter",
+]

@@ -32,7 +32,7 @@ import numpy as np
 from gymnasium import spaces
 
 from marvl_envs.backends import KITCHEN_SIGNALS, KITCHEN_SUBTASKS, kitchen_signal_name
-from marvl_envs.errors import MarvlError, unknown_choice
+from marvl_envs.errors import MarvlInputError, unknown_choice
 from marvl_envs.sim.base import OBSERVATION_FORMS
 from marvl_envs.sim.mujoco_frames import MujocoAdapter, exact_state, restore_exact_state
 
@@ -73,7 +73,7 @@ def parse_backend_task(name: str) -> tuple[str, ...]:
         if part not in KITCHEN_SUBTASKS:
             raise unknown_choice("Franka Kitchen subtask", part, KITCHEN_SUBTASKS, "check backend_task")
     if len(set(parts)) != len(parts):
-        raise MarvlError(f"backend_task {name!r}: a subtask appears twice")
+        raise MarvlInputError(f"backend_task {name!r}: a subtask appears twice")
     return parts
 
 
@@ -295,3 +295,15 @@ class GoalSetOracle:
         velocity = np.zeros(len(self.act_mid))
         velocity[:ARM_JOINTS] = (q_target - self.sim.data.qpos[:ARM_JOINTS]) / self.dt
         return np.clip((velocity - self.act_mid) / self.act_rng, -1.0, 1.0).astype(np.float32)
+
+
+__all__ = [
+    "APPROACH_STEPS",
+    "APPROACH_TOLERANCE",
+    "ARM_JOINTS",
+    "PART_SITES",
+    "SET_STEPS",
+    "GoalSetOracle",
+    "KitchenAdapter",
+    "parse_backend_task",
+]

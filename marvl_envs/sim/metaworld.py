@@ -29,7 +29,7 @@ from gymnasium import spaces
 from marvl_envs.backends import backend
 from marvl_envs.errors import unknown_choice
 from marvl_envs.sim.metaworld_signals import METAWORLD_SIGNALS, metaworld_signals
-from marvl_envs.sim.mujoco_frames import (  # noqa: F401  (RENDER_SETTINGS, free_camera: re-exported for tests)
+from marvl_envs.sim.mujoco_frames import (
     RENDER_SETTINGS,
     MujocoAdapter,
     exact_state,
@@ -180,3 +180,13 @@ class MetaWorldAdapter(MujocoAdapter):
         restore_exact_state(env.model, env.data, state["physics"])
         self._obs, self._init_obs = state["obs"].copy(), state["init_obs"].copy()
         self._info, self._steps = dict(state["info"]), state["steps"]
+
+
+__all__ = [
+    "EPISODE_ATTRIBUTE_TYPES",
+    "RENDER_SETTINGS",
+    "MetaWorldAdapter",
+    "episode_attributes",
+    "free_camera",
+    "metaworld_task_names",
+]

@@ -28,3 +28,9 @@ def metaworld_signals(
     signals["gripper_opening"] = float(obs[3])
     signals["step"] = float(step)
     return signals
+
+
+__all__ = [
+    "METAWORLD_SIGNALS",
+    "metaworld_signals",
+]

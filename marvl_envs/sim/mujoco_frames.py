@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from marvl_envs.errors import MarvlError
+from marvl_envs.errors import MarvlInputError, MarvlRuntimeError
 from marvl_envs.sim.base import BackendAdapter, rotate_upright
 from marvl_envs.specs import CameraSpec
 
@@ -99,7 +99,7 @@ def check_display() -> None:
     """
     backend = os.environ.get("MUJOCO_GL", "").lower().strip()
     if backend in _DISPLAY_BACKENDS and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
-        raise MarvlError(
+        raise MarvlRuntimeError(
             f"MUJOCO_GL={os.environ['MUJOCO_GL']!r} renders through a window, and this process has no display "
             "(DISPLAY and WAYLAND_DISPLAY are unset): unset MUJOCO_GL (marvl_envs then renders headless through "
             "EGL) or set MUJOCO_GL=egl (or osmesa) before importing marvl_envs"
@@ -151,9 +151,11 @@ class MujocoFrames:
         xml_path: str | None = None,
     ) -> None:
         if render_quality not in RENDER_SETTINGS:
-            raise MarvlError(f"render_quality={render_quality!r}: valid {list(RENDER_SETTINGS)}")
+            raise MarvlInputError(f"render_quality={render_quality!r}: valid {list(RENDER_SETTINGS)}")
         if render_quality == "decimated" and xml_path is None:
-            raise MarvlError("render_quality='decimated': this backend does not say which XML its model comes from")
+            raise MarvlInputError(
+                "render_quality='decimated': this backend does not say which XML its model comes from"
+            )
         self.model, self.data = model, data
         self.image_size = image_size
         self.render_quality = render_quality
@@ -185,7 +187,7 @@ class MujocoFrames:
             return _Renderer(draw, height, width)
         except Exception as exc:  # pragma: no cover - depends on the machine's GL stack
             backend = getattr(getattr(mujoco.gl_context, "GLContext", None), "__module__", None)
-            raise RuntimeError(
+            raise MarvlRuntimeError(
                 f"MuJoCo could not create an offscreen renderer with MUJOCO_GL={os.environ.get('MUJOCO_GL')!r} "
                 f"(GL backend in use: {backend}): {exc}. mujoco picks its GL backend from MUJOCO_GL when it is "
                 "first imported, so if mujoco was imported before marvl_envs set MUJOCO_GL, set MUJOCO_GL before "
@@ -282,3 +284,16 @@ class MujocoAdapter(BackendAdapter):
     def close(self) -> None:
         self.close_renderer()
         self.env.close()
+
+
+__all__ = [
+    "KINEMATICS",
+    "RENDER_SETTINGS",
+    "MujocoAdapter",
+    "MujocoFrames",
+    "check_display",
+    "exact_state",
+    "free_camera",
+    "physics_state",
+    "restore_exact_state",
+]

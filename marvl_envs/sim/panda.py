@@ -35,7 +35,7 @@ from typing import Any
 import numpy as np
 
 from marvl_envs.backends import PYBULLET_RENDERERS, SimOptions
-from marvl_envs.errors import MarvlError, unknown_choice
+from marvl_envs.errors import MarvlInputError, unknown_choice
 from marvl_envs.sim.base import rotate_upright
 from marvl_envs.sim.goal_conditioned import GoalConditionedAdapter
 from marvl_envs.sim.panda_oracles import (
@@ -205,7 +205,7 @@ class PandaAdapter(GoalConditionedAdapter):
         if egl and _egl_holder() not in (None, self):
             gc.collect()  # a dropped env in a reference cycle still holds the slot until collected
         if egl and _egl_holder() not in (None, self):
-            raise MarvlError(
+            raise MarvlInputError(
                 "pybullet_renderer='egl': this process already has a live EGL Panda simulator, and PyBullet's "
                 "eglRenderer keeps its GL state in process globals (a second one blanks both frames). Close the "
                 "other env first, use pybullet_renderer='tiny' here, or give each EGL env its own worker process"
@@ -296,3 +296,9 @@ class PandaAdapter(GoalConditionedAdapter):
 
     def close(self) -> None:
         self._release()
+
+
+__all__ = [
+    "PandaAdapter",
+    "tiny_frame",
+]

@@ -312,3 +312,15 @@ def make_panda_oracle(task: str) -> PandaOracle:
     if task not in phases:
         raise KeyError(f"unknown panda task {task!r}; expected one of {PANDA_TASKS}")
     return PandaOracle(task, phases[task](), loop_to=0 if task in ("push", "flip") else None)
+
+
+__all__ = [
+    "PANDA_GYM_IDS",
+    "PANDA_SIGNALS",
+    "PANDA_TASKS",
+    "PandaOracle",
+    "ensure_flip_texture",
+    "make_panda_env",
+    "make_panda_oracle",
+    "panda_signals",
+]

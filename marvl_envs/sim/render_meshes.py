@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from marvl_envs.errors import MarvlError
+from marvl_envs.errors import MarvlRuntimeError
 
 REDUCTION = 0.9  # share of a large mesh's faces removed
 MIN_FACES = 1000  # meshes with fewer faces are kept as they are (the table, drawers, handles)
@@ -31,7 +31,7 @@ def _simplify(verts: np.ndarray, faces: np.ndarray, reduction: float) -> tuple[n
     try:
         import fast_simplification
     except ImportError as exc:
-        raise MarvlError(
+        raise MarvlRuntimeError(
             "render_quality='decimated' needs the package 'fast-simplification' (pip install fast-simplification, "
             "or the [metaworld]/[robotics] extras); or use render_quality='fast'"
         ) from exc
@@ -78,7 +78,7 @@ def render_model(sim_model: Any, xml_path: str, reduction: float = REDUCTION) ->
     model, _ = _decimated(str(xml_path), float(reduction))
     for name in ("nbody", "ngeom", "nsite", "ncam", "nlight", "nq"):
         if getattr(model, name) != getattr(sim_model, name):
-            raise MarvlError(
+            raise MarvlRuntimeError(
                 f"render_quality='decimated': the model compiled from {xml_path} differs from the simulated one "
                 f"({name}: {getattr(model, name)} vs {getattr(sim_model, name)}); use render_quality='fast'"
             )
@@ -95,3 +95,14 @@ def sync_visuals(render: Any, sim: Any) -> None:
     for name in VISUAL_FIELDS:
         getattr(render, name)[:] = getattr(sim, name)
     render.vis.global_.fovy = sim.vis.global_.fovy
+
+
+__all__ = [
+    "KEEP_FACES",
+    "MIN_FACES",
+    "REDUCTION",
+    "VISUAL_FIELDS",
+    "face_counts",
+    "render_model",
+    "sync_visuals",
+]

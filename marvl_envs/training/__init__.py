@@ -10,3 +10,5 @@ What both sides need lives outside this package: model definitions and file form
 ``marvl_envs.sim.camera_poses``. ``tests/test_layering.py`` checks that gym.make, stepping and the
 vector envs load nothing from here.
 """
+
+__all__: list[str] = []  # the package's API is its submodules

@@ -169,14 +169,14 @@ def _check_request(
     """Refuse unknown tasks and options a task's backend lacks before the encoder loads."""
     from marvl_envs.backends import SimOptions, backend
     from marvl_envs.env import check_image_size
-    from marvl_envs.errors import MarvlError, unknown_choice
+    from marvl_envs.errors import MarvlInputError, unknown_choice
 
     reg = catalog.registry()
     for t in tasks:
         if t not in reg.tasks:
             raise unknown_choice("task", t, reg.tasks)
     if not tasks or not seeds:
-        raise MarvlError("evaluate_reward needs at least one task and one seed")
+        raise MarvlInputError("evaluate_reward needs at least one task and one seed")
     check_image_size(image_size)
     for t in tasks:  # every task's options too: a refusal after the first tasks ran would lose their work
         sim_backend = backend(reg.suites[reg.tasks[t].suite].backend)
@@ -185,11 +185,11 @@ def _check_request(
 
 
 def _check_calibration_seeds(calibration_seed: int, calibration_steps: int, seeds: Sequence[int]) -> None:
-    from marvl_envs.errors import MarvlError
+    from marvl_envs.errors import MarvlInputError
 
     # calibration starts at most one seeded episode per step: these are every seed it can draw
     if any(calibration_seed <= s < calibration_seed + calibration_steps for s in seeds):
-        raise MarvlError(f"calibration seeds from {calibration_seed} overlap the evaluated seeds {list(seeds)}")
+        raise MarvlInputError(f"calibration seeds from {calibration_seed} overlap the evaluated seeds {list(seeds)}")
 
 
 @dataclass(frozen=True)

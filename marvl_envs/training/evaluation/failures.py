@@ -66,7 +66,7 @@ from typing import Any
 import numpy as np
 
 import marvl_envs.training.evaluation.metrics as M
-from marvl_envs.errors import MarvlError, unknown_choice
+from marvl_envs.errors import MarvlInputError, unknown_choice
 from marvl_envs.reward.gating import cts_gate
 from marvl_envs.reward.modes import MODES, reference_mode
 from marvl_envs.reward.projection import cosine
@@ -100,11 +100,11 @@ class FailureConfig:
             if kind not in KINDS:
                 raise unknown_choice("failure kind", kind, KINDS)
         if "noisy" in self.kinds and not self.sigmas:
-            raise MarvlError("failure kind 'noisy' needs at least one noise level (sigmas)")
+            raise MarvlInputError("failure kind 'noisy' needs at least one noise level (sigmas)")
         if any(not (math.isfinite(s) and s > 0) for s in self.sigmas):
-            raise MarvlError(f"noise levels must be finite and > 0, got {list(self.sigmas)}")
+            raise MarvlInputError(f"noise levels must be finite and > 0, got {list(self.sigmas)}")
         if self.hover_steps is not None and (isinstance(self.hover_steps, bool) or self.hover_steps < 1):
-            raise MarvlError(f"hover_steps must be a whole number >= 1 or None, got {self.hover_steps!r}")
+            raise MarvlInputError(f"hover_steps must be a whole number >= 1 or None, got {self.hover_steps!r}")
 
     def as_dict(self) -> dict[str, Any]:
         return asdict(self)

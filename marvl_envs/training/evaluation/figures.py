@@ -155,3 +155,13 @@ def _shade(label: str, kind: str, lines: dict[str, Any]) -> float:
     """Lighter lines for the later members of a kind (noise levels, hover stages)."""
     same = [name for name, line in lines.items() if line["kind"] == kind]
     return 1.0 - 0.5 * same.index(label) / max(1, len(same) - 1) if len(same) > 1 else 1.0
+
+
+__all__ = [
+    "KIND_STYLES",
+    "failure_curves",
+    "reward_curves",
+    "similarity_heatmap",
+    "spearman_bars",
+    "switch_curves",
+]

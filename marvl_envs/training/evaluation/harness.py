@@ -319,3 +319,13 @@ def separability(encoder: Any, tasks: Sequence[str], camera: str) -> dict[str, A
     texts = [reg.tasks[t].instruction for t in names]
     matrix = M.similarity_matrix(encode_goal_images(encoder, images), encoder.encode_texts(texts))
     return {"tasks": names, "instructions": texts, "matrix": matrix.tolist(), "top1": M.top1_accuracy(matrix)}
+
+
+__all__ = [
+    "EXTRA_AFTER_SUCCESS",
+    "ORACLE_METRICS",
+    "SWITCH_METRICS",
+    "calibration_episodes",
+    "evaluate_task",
+    "separability",
+]

@@ -269,3 +269,25 @@ def precision_recall(counts: list[list[dict[str, Any]]]) -> dict[str, float]:
         "reached": reached,
         "median_lag": float(np.median(lags)) if lags else math.nan,
     }
+
+
+__all__ = [
+    "average_precision",
+    "drop_fraction",
+    "false_positive_rate",
+    "hover_gate",
+    "kendall_order",
+    "nanmean",
+    "no_progress_mask",
+    "precision_recall",
+    "range_normalise",
+    "saturation_ratio",
+    "saturation_step",
+    "similarity_matrix",
+    "spearman",
+    "stage_advance_counts",
+    "switch_variation",
+    "time_progress",
+    "top1_accuracy",
+    "video_voc",
+]

@@ -272,3 +272,19 @@ def stage_table(result: dict[str, Any], group: str = "seen") -> str:
         if group in groups:
             lines.append(f"| {task} | " + " | ".join(_fmt3(groups[group]["stages"][k]) for k in keys) + " |")
     return "\n".join(lines)
+
+
+__all__ = [
+    "FAILURE_TARGETS",
+    "PACKAGES",
+    "SUMMARY_METRICS",
+    "failure_table",
+    "meets",
+    "stage_table",
+    "summarise",
+    "summarise_failures",
+    "summary_table",
+    "to_jsonable",
+    "versions",
+    "write_json",
+]

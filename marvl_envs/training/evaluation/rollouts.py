@@ -355,3 +355,19 @@ def backend_signals(task: TaskSpec) -> frozenset[str]:
     """The signals ``task``'s backend reports (what its stages' progress may read)."""
     reg = catalog.registry()
     return frozenset(backend(reg.suites[task.suite].backend).signals[task.backend_task])
+
+
+__all__ = [
+    "ENCODE_BATCH",
+    "CameraReward",
+    "Curve",
+    "Embedder",
+    "Episode",
+    "backend_signals",
+    "run_actions",
+    "run_episode",
+    "signal_array",
+    "signal_dicts",
+    "stage_embeddings",
+    "switch_camera",
+]

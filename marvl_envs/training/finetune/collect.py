@@ -59,7 +59,7 @@ import numpy as np
 
 from marvl_envs import catalog
 from marvl_envs.backends import BACKENDS
-from marvl_envs.errors import MarvlError, unknown_choice
+from marvl_envs.errors import DatasetError, unknown_choice
 from marvl_envs.fileio import atomic_write
 from marvl_envs.specs import RENDER_QUALITIES, CameraSpec
 from marvl_envs.training.evaluation import PAPER_TASKS
@@ -67,10 +67,6 @@ from marvl_envs.training.evaluation import PAPER_TASKS
 FORMAT = "marvl-multiview"
 VERSION = 1
 SOURCES = ("oracle", "random")
-
-
-class DatasetError(MarvlError):
-    """A multi-view data set cannot be written or read; the message names the file and what to do."""
 
 
 @dataclass(frozen=True)

@@ -210,3 +210,15 @@ def compute_losses(
 
 def loss_items(losses: dict[str, Any]) -> dict[str, float]:
     return {k: float(v.detach()) for k, v in losses.items()}
+
+
+__all__ = [
+    "ALEXNET_FILE",
+    "Batch",
+    "LossWeights",
+    "Perceptual",
+    "compute_losses",
+    "info_nce",
+    "loss_items",
+    "perceptual_loss",
+]

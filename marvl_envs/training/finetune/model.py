@@ -132,3 +132,15 @@ class SceneViewModel(nn.Module):
 
 def count_parameters(module: nn.Module) -> int:
     return sum(p.numel() for p in module.parameters())
+
+
+__all__ = [
+    "CBAM",
+    "PAPER_CHANNELS",
+    "TARGET_RATIO",
+    "Decoder",
+    "DecoderConfig",
+    "SceneViewModel",
+    "UpBlock",
+    "count_parameters",
+]

@@ -445,3 +445,13 @@ def format_report(report: Mapping[str, Any]) -> str:
     if n_info:
         lines.append(", ".join(n_info) + "; task>view = silhouette by task above silhouette by view")
     return "\n".join(lines)
+
+
+__all__ = [
+    "METRIC_KEYS",
+    "diagonal_accuracy",
+    "embedding_metrics",
+    "format_report",
+    "similarity_matrix",
+    "write_report",
+]

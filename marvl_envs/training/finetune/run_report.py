@@ -107,3 +107,12 @@ def write_finetune_report(run_dir: str | Path, data_dir: str | Path | None = Non
         view=data.view, task_names=data.task_names, text_before=texts, text_after=texts,
         reconstructions=reconstructions(model, data, size) or None, meta=meta,
     )  # fmt: skip
+
+
+__all__ = [
+    "RECON_COLUMNS",
+    "embed",
+    "load_model",
+    "reconstructions",
+    "write_finetune_report",
+]

@@ -39,7 +39,7 @@ from marvl_envs.encoders.finetuned import CONFIG_FILE as CONFIG
 from marvl_envs.encoders.finetuned import WEIGHTS_FILE as WEIGHTS
 from marvl_envs.encoders.image_towers import TowerInfo, image_tower
 from marvl_envs.encoders.resize import resize_uint8
-from marvl_envs.errors import MarvlError
+from marvl_envs.errors import FinetuneError
 from marvl_envs.fileio import atomic_write
 
 from .collect import MultiView, load_multiview
@@ -51,10 +51,6 @@ log = logging.getLogger(__name__)
 VERSION = 1
 CHECKPOINT = "checkpoint.pt"
 HISTORY = "history.json"
-
-
-class FinetuneError(MarvlError):
-    """A fine-tuning run cannot start or resume; the message says why and what to do."""
 
 
 @dataclass(frozen=True)
@@ -413,3 +409,19 @@ def _write_final(
     config[CHECKSUM_KEY] = config_sha256(config)  # an edited config (its base_backbone) is refused at load
     atomic_write(out / CONFIG, json.dumps(config, indent=1).encode())  # last: its presence marks a finished run
     (out / CHECKPOINT).unlink(missing_ok=True)  # the resume state (optimiser moments) is not needed any more
+
+
+__all__ = [
+    "CHECKPOINT",
+    "HISTORY",
+    "VERSION",
+    "FinetuneConfig",
+    "FinetuneError",
+    "Parts",
+    "TripletSampler",
+    "build_parts",
+    "finetune",
+    "lr_factor",
+    "make_batch",
+    "set_trainable",
+]

@@ -487,3 +487,24 @@ def load_dataset(folder: Path, tasks: Sequence[str]) -> dict[str, np.ndarray]:
                 parts.setdefault(name, []).append(z[name])
             parts.setdefault("task", []).append(np.full(len(z["stage"]), i, np.int16))
     return {name: np.concatenate(values) for name, values in parts.items()}
+
+
+__all__ = [
+    "DATA_VERSION",
+    "LABELS",
+    "RANDOM_POSE",
+    "SOURCE_NOISY",
+    "SOURCE_ORACLE",
+    "SOURCE_PAUSE",
+    "SOURCE_RANDOM",
+    "TRAIN_SEED_RANGE",
+    "CollectConfig",
+    "TaskFrames",
+    "collect",
+    "collect_task",
+    "default_cache_dir",
+    "load_dataset",
+    "stage_progress",
+    "task_rng",
+    "training_tasks",
+]

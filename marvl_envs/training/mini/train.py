@@ -39,7 +39,7 @@ import torch.nn.functional as F
 import marvl_envs.training.mini.data as data_mod
 from marvl_envs import catalog
 from marvl_envs.encoders.mini_tower import DEFAULT_ARCH, MiniImageTower
-from marvl_envs.errors import MarvlError
+from marvl_envs.errors import MarvlInputError
 from marvl_envs.fileio import atomic_write
 
 QUICK_TASKS = ("drawer-open", "button-press-topdown", "reach")
@@ -339,11 +339,11 @@ def _per_task_weights(tasks: list[str], weights: dict[str, float]) -> np.ndarray
     for name, w in weights.items():
         flag = f"--backend-weight {name}={w}"
         if name not in BACKENDS:
-            raise MarvlError(f"{flag}: {name!r} is not a backend; known: {list(BACKENDS)}")
+            raise MarvlInputError(f"{flag}: {name!r} is not a backend; known: {list(BACKENDS)}")
         if not (math.isfinite(w) and w > 0):  # inf would turn every draw probability into nan
-            raise MarvlError(f"{flag}: weights must be > 0 and finite (e.g. {name}=3)")
+            raise MarvlInputError(f"{flag}: weights must be > 0 and finite (e.g. {name}=3)")
         if name not in backend_of:
-            raise MarvlError(f"{flag}: none of the training tasks is a {name} task")
+            raise MarvlInputError(f"{flag}: none of the training tasks is a {name} task")
     return np.array([weights.get(b, 1.0) for b in backend_of], np.float64)
 
 
@@ -363,7 +363,7 @@ def parse_backend_weights(items: list[str] | None) -> tuple[tuple[str, float], .
         except ValueError:
             sep = ""
         if not sep or not name:
-            raise MarvlError(f"--backend-weight {item!r}: expected BACKEND=WEIGHT, e.g. panda=3")
+            raise MarvlInputError(f"--backend-weight {item!r}: expected BACKEND=WEIGHT, e.g. panda=3")
     return tuple(out)
 
 
@@ -374,14 +374,14 @@ def _check_init_architecture(folder: Path, config: dict[str, Any]) -> None:
 
     what = "--init continues from mini weights: a folder `marvl train-backbone` wrote, or 'mini' (the shipped ones)"
     if config.get("format") == FINETUNED_FORMAT:
-        raise MarvlError(
+        raise MarvlInputError(
             f"--init {folder} is a `marvl finetune` run, not mini weights; {what}. "
             f"Use the fine-tuned tower as a backbone instead: backbone='finetuned:{folder}'"
         )
     arch = config.get("architecture")
     missing = check_arch(arch) if isinstance(arch, dict) else ["architecture"]
     if missing:
-        raise MarvlError(f"--init {folder}: its config.json lacks {missing}, so it is not mini weights; {what}")
+        raise MarvlInputError(f"--init {folder}: its config.json lacks {missing}, so it is not mini weights; {what}")
 
 
 def _init_weights(init: str | os.PathLike[str]) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
@@ -408,16 +408,16 @@ def _whole(value: object) -> bool:
 def _check_run_args(cfg: TrainConfig, seconds_budget: float | None, seed: int) -> None:
     """Refuse settings a run would only trip over after collecting its data (up to an hour)."""
     if not _whole(cfg.steps) or cfg.steps < 1:
-        raise MarvlError(f"--steps {cfg.steps}: the number of optimiser steps must be a whole number >= 1")
+        raise MarvlInputError(f"--steps {cfg.steps}: the number of optimiser steps must be a whole number >= 1")
     if not (math.isfinite(cfg.lr) and cfg.lr > 0):
-        raise MarvlError(f"--lr {cfg.lr}: the learning rate must be a finite number > 0 (default 2e-3)")
+        raise MarvlInputError(f"--lr {cfg.lr}: the learning rate must be a finite number > 0 (default 2e-3)")
     if seconds_budget is not None and not (math.isfinite(seconds_budget) and seconds_budget > 0):
-        raise MarvlError(
+        raise MarvlInputError(
             f"--seconds {seconds_budget}: the time budget must be a finite number of seconds > 0 "
             "(leave --seconds out for no budget)"
         )
     if not _whole(seed) or seed < 0:  # numpy refuses negative seeds, but only once training starts
-        raise MarvlError(f"--seed {seed}: the seed must be a whole number >= 0")
+        raise MarvlInputError(f"--seed {seed}: the seed must be a whole number >= 0")
 
 
 def _check_out_dir(out_dir: Path) -> None:
@@ -425,7 +425,7 @@ def _check_out_dir(out_dir: Path) -> None:
     for path in (out_dir, *out_dir.parents):
         if path.exists():
             if not path.is_dir():
-                raise MarvlError(
+                raise MarvlInputError(
                     f"--out {out_dir}: {path} is a file, not a folder; give a folder for the weights "
                     "(model.safetensors and config.json are written into it)"
                 )
@@ -533,7 +533,9 @@ def _collect_config(task_list: list[str], seed: int, input_size: int | None, qui
     collect_cfg = data_mod.CollectConfig(tasks=tuple(task_list), seed=seed)
     if input_size is not None:
         if not _whole(input_size) or not 32 <= input_size <= 256:
-            raise MarvlError(f"--input-size {input_size}: the tower's input must be a whole number of px in 32-256")
+            raise MarvlInputError(
+                f"--input-size {input_size}: the tower's input must be a whole number of px in 32-256"
+            )
         collect_cfg = replace(collect_cfg, image_size=max(collect_cfg.image_size, int(input_size)))
     if quick:
         collect_cfg = replace(collect_cfg, seeds=(10, 11, 12), noisy_from=2, pause_every=2, random_episodes=1,
@@ -696,3 +698,23 @@ def main(argv: list[str] | None = None) -> None:
 
 if __name__ == "__main__":
     main()
+
+
+__all__ = [
+    "EVAL_SEEDS",
+    "QUICK_TASKS",
+    "TrainConfig",
+    "augment",
+    "channel_stats",
+    "end_progress",
+    "fit",
+    "losses",
+    "main",
+    "native_bf16",
+    "parse_backend_weights",
+    "progress_targets",
+    "shrink_frames",
+    "stage_texts",
+    "train_backbone",
+    "write_weights",
+]
