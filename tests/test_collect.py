@@ -14,6 +14,7 @@ import pytest
 pytest.importorskip("metaworld")
 
 from marvl_envs.cli import main
+from marvl_envs.errors import MarvlInputError
 from marvl_envs.sim.camera_poses import HELD_OUT_FORWARD
 from marvl_envs.training.finetune import collect as C
 from marvl_envs.training.finetune.collect import CollectConfig, DatasetError, collect_multiview, load_multiview
@@ -142,7 +143,7 @@ def test_failure_leaves_nothing(tmp_path: Path, monkeypatch: pytest.MonkeyPatch)
     [({"views": 1}, "at least 2 views"), ({"images": 2}, "not even one scene"), ({"tasks": ("no-such",)}, "no-such")],
 )
 def test_bad_config(tmp_path: Path, changes: dict, match: str) -> None:
-    with pytest.raises(C.MarvlError, match=match):
+    with pytest.raises(MarvlInputError, match=match):  # a DatasetError or an unknown task
         collect_multiview(CollectConfig(**{"views": 3, **changes}), tmp_path / "out", progress=False)
     assert not (tmp_path / "out").exists()
 
