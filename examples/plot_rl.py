@@ -30,6 +30,8 @@ import numpy as np
 
 from marvl_envs.plotting import subplots
 
+NO_TASK_REWARD = "-"  # rl_comparison.py's task_reward column of a mode that never reads the task reward
+
 ROOT = Path(__file__).resolve().parent.parent
 MODE_ORDER = ("sparse", "dense", "progress", "marvl-state", "marvl", "clip", "marvl-no-cts")
 COLOURS = {"sparse": "tab:gray", "dense": "tab:green", "marvl": "tab:blue", "clip": "tab:orange",
@@ -59,7 +61,8 @@ def read(path: Path, algo: str | None = None) -> dict[tuple[str, str], dict[str,
         cell = (r["task"], r["camera"])
         runs[cell][line_name(r, backbones)][int(r["seed"])][int(r["step"])] = float(r["success_rate"])
         layouts[cell].add(r.get("layout") or "episode")  # files before the column: episode
-        conventions[cell].add(r.get("task_reward") or "success")  # files before the column: 1/0
+        if r.get("task_reward") != NO_TASK_REWARD:  # dense reads no task reward: its rows fit either convention
+            conventions[cell].add(r.get("task_reward") or "success")  # files before the column: 1/0
     mixed = {label(*cell): sorted(v) for cell, v in layouts.items() if len(v) > 1}
     if mixed:  # a fixed layout and per-episode layouts are different tasks: never one curve
         raise SystemExit(f"{path} mixes task layouts in one panel {mixed}; keep each layout's rows in its own file")

@@ -48,6 +48,9 @@ COLUMNS = ("task", "camera", "mode", "algo", "seed", "step", "success_rate", "go
 # what rows written before a column existed mean: the 0/1 task reward, and `mini` for the modes that encode frames
 COLUMN_DEFAULTS = {"task_reward": "success", "backbone": "mini"}
 NO_BACKBONE = "-"  # the backbone column of a mode that encodes no frame (sparse, dense, the state controls)
+# the task_reward column of a mode whose reward never reads the task reward (dense: the backend's own reward):
+# its runs are the same experiment in either convention, so one set of rows serves both grids
+NO_TASK_REWARD = "-"
 # Until a run of a kind has finished in --out, --finish-by goes by these: steps/s of the slowest finished
 # sbx-SAC run of each kind on the 2-core CI machine with two lanes (sessions 10-11), and the wall time of
 # `marvl calibrate` per 10k random steps there. A kind missing here (fetch, kitchen) has no guess and starts.
@@ -207,7 +210,8 @@ def run_dir(args: argparse.Namespace, run: Run) -> Path:
     tag = "-fixed" if run.layout(args.goal_observation) == "fixed" else ""
     quality = render_quality(args, run)
     tag += f"-{quality}" if quality else ""
-    tag += "" if args.task_reward == "success" else f"-{args.task_reward}"  # earlier folders keep their names
+    convention = task_reward_column(args, run)  # a dense run is one folder for both conventions
+    tag += "" if convention in ("success", NO_TASK_REWARD) else f"-{convention}"  # earlier folders keep their names
     tag += "" if args.shaping == "absolute" else f"-{args.shaping}"
     return args.out / f"{run.env_id}-{args.lib}-{args.algo}-{run.mode}-{args.backbone}-s{run.seed}{tag}"
 
@@ -286,7 +290,7 @@ def _merge_results_locked(args: argparse.Namespace, runs: list[Run]) -> int:
         cell = {"task": run.task, "camera": run.camera or "default", "mode": run.mode,
                 "algo": f"{args.lib}-{args.algo}", "seed": run.seed,
                 "goal_obs": args.goal_observation if is_metaworld(run.task) else "visible",
-                "layout": run.layout(args.goal_observation), "task_reward": args.task_reward,
+                "layout": run.layout(args.goal_observation), "task_reward": task_reward_column(args, run),
                 "backbone": backbone_column(args, run)}  # fmt: skip
         with path.open() as f:
             evals = list(csv.DictReader(f))
@@ -321,6 +325,8 @@ def with_defaults(row: dict[str, Any]) -> dict[str, Any]:
     for column, default in COLUMN_DEFAULTS.items():
         if not out.get(column):
             out[column] = default if column != "backbone" or get_mode(out["mode"]).uses_vlm else NO_BACKBONE
+    if get_mode(out["mode"]).backend_reward:  # rows written before NO_TASK_REWARD named their run's flag
+        out["task_reward"] = NO_TASK_REWARD
     return out
 
 
@@ -328,9 +334,13 @@ def backbone_column(args: argparse.Namespace, run: Run) -> str:
     return args.backbone if get_mode(run.mode).uses_vlm else NO_BACKBONE
 
 
+def task_reward_column(args: argparse.Namespace, run: Run) -> str:
+    return NO_TASK_REWARD if get_mode(run.mode).backend_reward else args.task_reward
+
+
 def result_key(args: argparse.Namespace, run: Run) -> tuple[str, ...]:
     return (run.task, run.camera or "default", run.mode, f"{args.lib}-{args.algo}", str(run.seed),
-            run.layout(args.goal_observation), args.task_reward, backbone_column(args, run))  # fmt: skip
+            run.layout(args.goal_observation), task_reward_column(args, run), backbone_column(args, run))  # fmt: skip
 
 
 def finished_in_results(args: argparse.Namespace) -> set[tuple[str, ...]]:

@@ -53,10 +53,10 @@ def test_merging_one_learners_run_keeps_anothers_rows_of_the_same_cell(tmp_path)
     assert kept == {("sbx-sac", "0", "0.0"), ("sbx-sac", "5000", "0.3"), ("sb3-sac", "0", "0.1"),
                     ("sb3-sac", "5000", "0.4")}  # fmt: skip
     # both learners' rows reach the budget; the grid skips only its own learner's
-    # rows written before the task_reward and backbone columns read as the 0/1 reward, no backbone (dense)
-    assert rl.finished_in_results(args) == {("reach", "default", "dense", learner, "0", "fixed", "success", "-")
+    # rows written before the task_reward and backbone columns: dense reads no task reward and encodes no frame
+    assert rl.finished_in_results(args) == {("reach", "default", "dense", learner, "0", "fixed", "-", "-")
                                             for learner in ("sbx-sac", "sb3-sac")}  # fmt: skip
-    assert rl.result_key(args, run) == ("reach", "default", "dense", "sb3-sac", "0", "fixed", "success", "-")
+    assert rl.result_key(args, run) == ("reach", "default", "dense", "sb3-sac", "0", "fixed", "-", "-")
     assert folder.name.endswith("-s0-fixed")  # named apart from earlier per-episode-layout runs
 
 
@@ -362,6 +362,22 @@ def test_runs_in_another_task_reward_convention_are_other_cells(tmp_path):
     assert {(r["task_reward"], r["backbone"]) for r in rows} == {("success", "-"), ("success-1", "-")}
 
 
+def test_dense_rows_serve_both_task_reward_conventions(tmp_path):
+    """The dense reward is the backend's own and never reads the task reward: a dense run is the same experiment
+    in either convention, so its rows (and run folder) count for a -1/0 grid too, unlike sparse's."""
+    rl = load_example("rl_comparison")
+    results = tmp_path / "results.csv"
+    write_rows(results, [row("sbx-sac", 0, 0.0), row("sbx-sac", 5000, 0.3)])  # dense, before the column
+    argv = ["--tasks", "reach", "--modes", "dense", "sparse", "--seeds", "0", "--steps", "5000",
+            "--out", str(tmp_path / "r"), "--results", str(results)]  # fmt: skip
+    shifted = rl.parse_args([*argv, "--task-reward", "success-1"])
+    dense, sparse = rl.Run("reach", None, "dense", 0), rl.Run("reach", None, "sparse", 0)
+    assert rl.result_key(shifted, dense) in rl.finished_in_results(shifted)
+    assert rl.result_key(shifted, sparse) not in rl.finished_in_results(shifted)
+    assert rl.run_dir(shifted, dense) == rl.run_dir(rl.parse_args(argv), dense)
+    assert rl.run_dir(shifted, sparse) != rl.run_dir(rl.parse_args(argv), sparse)
+
+
 def test_plot_keeps_conventions_apart_and_names_a_modes_backbones(tmp_path):
     plot = load_example("plot_rl")
     cols = ("task", "camera", "mode", "algo", "seed", "step", "success_rate", "goal_obs", "layout", "task_reward",
@@ -384,3 +400,9 @@ def test_plot_keeps_conventions_apart_and_names_a_modes_backbones(tmp_path):
         writer.writerows(rows)
     with pytest.raises(SystemExit, match="mixes task reward conventions"):
         plot.read(path)
+    rows[-1] = base | {"mode": "dense", "backbone": "-", "step": 0, "success_rate": 0.0, "task_reward": "-"}
+    with path.open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=cols)
+        writer.writeheader()
+        writer.writerows(rows)
+    assert "dense" in plot.read(path)[("reach", "default")]  # dense reads no task reward: fits either convention
