@@ -79,7 +79,8 @@ def test_top1_accuracy_both_directions() -> None:
 
 
 # --- the harness's pipelines give the env's reward ----------------------------------------------------------------
-@pytest.mark.parametrize("mode", ["marvl", "tdp+cts"])  # multi- and single-stage embeddings, both gated
+# multi- and single-stage embeddings, both gated; the state modes replay the recorded signals, gated and not
+@pytest.mark.parametrize("mode", ["marvl", "tdp+cts", "marvl-state", "progress"])
 def test_replayed_pipeline_matches_the_env_reward(mode: str) -> None:
     import gymnasium as gym
 
@@ -94,15 +95,19 @@ def test_replayed_pipeline_matches_the_env_reward(mode: str) -> None:
     cam = catalog.registry().camera("reach", None)
     ours = CameraReward(encoder, base.task_spec, cam, [mode], base.params)
     cal = run_episode(base, encoder, 7, "random", lambda t: [cam], 8)
-    ours.calibrate([cal.sequence(cam.name)])
+    ours.calibrate([cal])
     theta = ours.theta(mode)
     assert theta is not None
     env.reset(seed=100)  # a new fixed layout: it gets its threshold at this reset, so ours is set after it
-    base.reward_model.pipeline.calibrator = OnlineCalibrator.from_theta(theta)
+    if base.state_reward is not None:
+        base.state_reward.calibrator = OnlineCalibrator.from_theta(theta)
+    else:
+        base.reward_model.pipeline.calibrator = OnlineCalibrator.from_theta(theta)
     oracle = base.sim.make_oracle()
     env_rewards = [env.step(oracle())[4]["r_vlm"] for _ in range(25)]
     ep = run_episode(base, encoder, 100, "oracle", lambda t: [cam], 25)
-    np.testing.assert_allclose(ours.curve(mode, ep.sequence(cam.name)).r_vlm, env_rewards, atol=1e-6)
+    np.testing.assert_allclose(ours.curve(mode, ours.inputs(mode, ep)).r_vlm, env_rewards, atol=1e-6)
+    assert np.ptp(env_rewards) > 0  # the expert's reward moves: the comparison is not of two flat lines
     env.close()
 
 

@@ -245,33 +245,7 @@ def _camera_metrics(
         if m in fixed and MODES[m].multi_stage:
             out["oracle"][m]["stage_advances"] = [int(cv.advanced.sum()) for cv in fixed[m]]
 
-    # random policy: gated modes by their gated stage reward, the others by r_vlm scaled to the oracle's range
-    masks = [M.no_progress_mask(ep.dense, ep.success) for ep in random_eps]
-    for m in [*modes, reference]:
-        oracle_vals = np.concatenate(curves_of[m]) if curves_of[m] else np.zeros(1)
-        low, high = float(oracle_vals.min()), float(oracle_vals.max())
-        values, above, advances = [], [], 0
-        for ep in random_eps:
-            if m == reference:
-                values.append(M.range_normalise(ep.dense, low, high))
-                continue
-            cv = reward.curve(m, reward.inputs(m, ep))
-            values.append(cv.r_stage if MODES[m].gated else M.range_normalise(cv.r_vlm, low, high))
-            theta = reward.theta(m)
-            above.append(cv.score > theta[cv.stage] if theta is not None else np.zeros(len(cv.score), bool))
-            advances += int(cv.advanced.any())
-        mask = np.concatenate(masks) if masks else np.zeros(0, bool)
-        entry: dict[str, Any] = {
-            "false_positive_rate": M.false_positive_rate(np.concatenate(values), mask) if values else math.nan,
-            "normalisation": "r_stage (gated)" if m != reference and MODES[m].gated else "oracle-range",
-            "oracle_range": [low, high],
-            "no_progress_steps": int(mask.sum()),
-            "steps": int(mask.size),
-        }
-        if m != reference:
-            entry["above_theta_rate"] = M.false_positive_rate(np.concatenate(above).astype(float), mask)
-            entry["episodes_with_stage_advance"] = advances
-        out["random"][m] = entry
+    out["random"] = _random_metrics(reward, modes, curves_of, random_eps)
 
     for m in modes:
         per_seed = []
@@ -300,6 +274,42 @@ def _camera_metrics(
         },
     }
     return out, trace
+
+
+def _random_metrics(
+    reward: CameraReward, modes: Sequence[str], curves_of: dict[str, list[np.ndarray]], random_eps: list[Episode]
+) -> dict[str, Any]:
+    """The random policy's false positives per mode (the reference last): gated modes by their gated stage reward,
+    the others by r_vlm scaled to the oracle's range (``curves_of``: each mode's oracle rewards)."""
+    reference = reference_mode().name
+    out: dict[str, Any] = {}
+    masks = [M.no_progress_mask(ep.dense, ep.success) for ep in random_eps]
+    for m in [*modes, reference]:
+        oracle_vals = np.concatenate(curves_of[m]) if curves_of[m] else np.zeros(1)
+        low, high = float(oracle_vals.min()), float(oracle_vals.max())
+        values, above, advances = [], [], 0
+        for ep in random_eps:
+            if m == reference:
+                values.append(M.range_normalise(ep.dense, low, high))
+                continue
+            cv = reward.curve(m, reward.inputs(m, ep))
+            values.append(cv.r_stage if MODES[m].gated else M.range_normalise(cv.r_vlm, low, high))
+            theta = reward.theta(m)
+            above.append(cv.score > theta[cv.stage] if theta is not None else np.zeros(len(cv.score), bool))
+            advances += int(cv.advanced.any())
+        mask = np.concatenate(masks) if masks else np.zeros(0, bool)
+        entry: dict[str, Any] = {
+            "false_positive_rate": M.false_positive_rate(np.concatenate(values), mask) if values else math.nan,
+            "normalisation": "r_stage (gated)" if m != reference and MODES[m].gated else "oracle-range",
+            "oracle_range": [low, high],
+            "no_progress_steps": int(mask.sum()),
+            "steps": int(mask.size),
+        }
+        if m != reference:
+            entry["above_theta_rate"] = M.false_positive_rate(np.concatenate(above).astype(float), mask)
+            entry["episodes_with_stage_advance"] = advances
+        out[m] = entry
+    return out
 
 
 def _as_list(theta: np.ndarray | None) -> list[float] | None:

@@ -450,12 +450,8 @@ def _fail(path: Path, what: str, fix: str) -> DatasetError:
     return DatasetError(f"{path}: {what}; {fix}")
 
 
-def load_multiview(path: str | os.PathLike[str]) -> MultiView:
-    """Read and check a data set written by :func:`collect_multiview` (every image's sha256 included)."""
-    from PIL import Image
-
-    folder = Path(path)
-    recollect = f"run `marvl collect --out {folder}`"
+def _read_manifest(folder: Path, recollect: str) -> dict[str, Any]:
+    """``folder``'s manifest.json, checked for format, version and the keys :func:`load_multiview` reads."""
     manifest_path = folder / "manifest.json"
     if not folder.is_dir():
         partials = sorted(folder.parent.glob(f"{folder.name}.partial-*")) if folder.parent.is_dir() else []
@@ -480,6 +476,34 @@ def load_multiview(path: str | os.PathLike[str]) -> MultiView:
     missing = [k for k in ("tasks", "views", "scenes", "images") if not isinstance(manifest.get(k), (dict, list))]
     if missing:
         raise _fail(manifest_path, f"lacks {missing}", f"the data set is corrupt; {recollect} --overwrite")
+    return manifest
+
+
+def _read_image(file: Path, entry: dict[str, Any], recollect: str) -> np.ndarray:
+    """One data-set image as uint8 RGB, after checking its sha256 against the manifest entry."""
+    from PIL import Image
+
+    try:
+        data = file.read_bytes()
+    except OSError:
+        raise _fail(file, "image missing", f"the data set is incomplete; {recollect} --overwrite") from None
+    if hashlib.sha256(data).hexdigest() != entry.get("sha256"):
+        raise _fail(file, "sha256 mismatch (corrupt image)", f"{recollect} --overwrite")
+    try:
+        with Image.open(io.BytesIO(data)) as im:
+            frame = np.asarray(im.convert("RGB"), dtype=np.uint8)
+    except OSError as exc:
+        raise _fail(file, f"cannot be decoded ({exc})", f"{recollect} --overwrite") from None
+    return frame
+
+
+def load_multiview(path: str | os.PathLike[str]) -> MultiView:
+    """Read and check a data set written by :func:`collect_multiview` (every image's sha256 included)."""
+
+    folder = Path(path)
+    recollect = f"run `marvl collect --out {folder}`"
+    manifest_path = folder / "manifest.json"
+    manifest = _read_manifest(folder, recollect)
 
     task_names = list(manifest["tasks"])
     task_index = {t: i for i, t in enumerate(task_names)}
@@ -500,17 +524,7 @@ def load_multiview(path: str | os.PathLike[str]) -> MultiView:
             raise _fail(manifest_path, f"image path {entry.get('file')!r} leaves the data set folder", "it is corrupt")
         if int(entry.get("scene", -1)) not in scene_task or int(entry.get("view", -1)) not in view_set:
             raise _fail(manifest_path, f"{entry.get('file')}: unknown scene or view id", "it is corrupt")
-        try:
-            data = file.read_bytes()
-        except OSError:
-            raise _fail(file, "image missing", f"the data set is incomplete; {recollect} --overwrite") from None
-        if hashlib.sha256(data).hexdigest() != entry.get("sha256"):
-            raise _fail(file, "sha256 mismatch (corrupt image)", f"{recollect} --overwrite")
-        try:
-            with Image.open(io.BytesIO(data)) as im:
-                frame = np.asarray(im.convert("RGB"), dtype=np.uint8)
-        except OSError as exc:
-            raise _fail(file, f"cannot be decoded ({exc})", f"{recollect} --overwrite") from None
+        frame = _read_image(file, entry, recollect)
         if frames and frame.shape != frames[0].shape:
             raise _fail(file, f"shape {frame.shape} differs from the others' {frames[0].shape}", "it is corrupt")
         frames.append(frame)

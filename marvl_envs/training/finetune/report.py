@@ -351,7 +351,52 @@ def write_report(
     ``meta`` keys are merged into the top level of the report (a key that collides with one of the report's own
     raises ``ValueError``). The returned dict keeps NaN as ``float('nan')``.
     """
+    before, after, task, view, names, texts = _checked_inputs(
+        before, after, task, view, task_names, text_before, text_after
+    )
+    rows = _check_reconstructions(reconstructions) if reconstructions is not None else None
+    stages: dict[str, dict[str, Any]] = {}
+    for stage, emb in (("before", before), ("after", after)):
+        matrix = similarity_matrix(emb, task, texts[stage])
+        metrics: dict[str, Any] = dict(embedding_metrics(emb, task, view))
+        metrics["diagonal_accuracy"] = diagonal_accuracy(matrix)
+        metrics["similarity"] = matrix
+        stages[stage] = metrics
+    report = _report_dict(stages, len(before), names, view, bool(rows), meta)
+
     out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    _plot_tsne(
+        out / "tsne.png",
+        [("before", before, stages["before"]), ("after", after, stages["after"])],
+        task,
+        view,
+        names,
+        seed,
+    )
+    _plot_similarity(
+        out / "similarity.png",
+        [(stage, stages[stage]["similarity"], stages[stage]["diagonal_accuracy"]) for stage in ("before", "after")],
+        names,
+    )
+    if rows:
+        _plot_reconstructions(out / "reconstructions.png", rows)
+    text = json.dumps(to_jsonable(report), indent=1, allow_nan=False) + "\n"
+    atomic_write(out / "report.json", text.encode())
+    return report
+
+
+def _checked_inputs(
+    before: np.ndarray,
+    after: np.ndarray,
+    task: np.ndarray,
+    view: np.ndarray,
+    task_names: list[str],
+    text_before: np.ndarray,
+    text_after: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, list[str], dict[str, np.ndarray]]:
+    """:func:`write_report`'s arrays checked against each other (rows, dimensions, ids), before anything is written;
+    the instruction embeddings keyed by the stage ("before" / "after") whose space they are in."""
     before = _as_embeddings(before, "before")
     n = len(before)
     after = _as_embeddings(after, "after")
@@ -373,16 +418,18 @@ def write_report(
         if arr.shape[1] != i_emb.shape[1]:
             raise ValueError(f"{t_name} has dimension {arr.shape[1]} but {i_name} has dimension {i_emb.shape[1]}")
         texts[i_name] = arr
-    rows = _check_reconstructions(reconstructions) if reconstructions is not None else None
+    return before, after, task, view, names, texts
 
-    stages: dict[str, dict[str, Any]] = {}
-    for stage, emb in (("before", before), ("after", after)):
-        matrix = similarity_matrix(emb, task, texts[stage])
-        metrics: dict[str, Any] = dict(embedding_metrics(emb, task, view))
-        metrics["diagonal_accuracy"] = diagonal_accuracy(matrix)
-        metrics["similarity"] = matrix
-        stages[stage] = metrics
 
+def _report_dict(
+    stages: dict[str, dict[str, Any]],
+    n: int,
+    names: list[str],
+    view: np.ndarray,
+    has_reconstructions: bool,
+    meta: dict[str, Any] | None,
+) -> dict[str, Any]:
+    """report.json's content: both stages' metrics (the similarity matrices apart), counts, files, ``meta``."""
     report: dict[str, Any] = {
         "before": {k: v for k, v in stages["before"].items() if k != "similarity"},
         "after": {k: v for k, v in stages["after"].items() if k != "similarity"},
@@ -394,31 +441,17 @@ def write_report(
         "task_names": names,
         "similarity_before": stages["before"]["similarity"].tolist(),
         "similarity_after": stages["after"]["similarity"].tolist(),
-        "files": ["tsne.png", "similarity.png", *(["reconstructions.png"] if rows else []), "report.json"],
+        "files": [
+            "tsne.png",
+            "similarity.png",
+            *(["reconstructions.png"] if has_reconstructions else []),
+            "report.json",
+        ],
     }
     for key, value in (meta or {}).items():
         if key in report:
             raise ValueError(f"meta key {key!r} collides with a report field")
         report[key] = value
-
-    out.mkdir(parents=True, exist_ok=True)
-    _plot_tsne(
-        out / "tsne.png",
-        [("before", before, stages["before"]), ("after", after, stages["after"])],
-        task,
-        view,
-        names,
-        seed,
-    )
-    _plot_similarity(
-        out / "similarity.png",
-        [(stage, stages[stage]["similarity"], stages[stage]["diagonal_accuracy"]) for stage in ("before", "after")],
-        names,
-    )
-    if rows:
-        _plot_reconstructions(out / "reconstructions.png", rows)
-    text = json.dumps(to_jsonable(report), indent=1, allow_nan=False) + "\n"
-    atomic_write(out / "report.json", text.encode())
     return report
 
 

@@ -271,6 +271,7 @@ def finetune(
     autocast = torch.autocast("cuda", dtype=torch.bfloat16, enabled=dev.startswith("cuda"))
     t0 = time.perf_counter()
     bar = tqdm(total=config.total_epochs, initial=start_epoch, desc="finetune", unit="epoch", disable=not progress)
+    step = _Step(model, parts, config, optimizer, scheduler, perceptual, autocast)
     for epoch in range(start_epoch, config.total_epochs):
         stage, _ = config.stage_of(epoch)
         set_trainable(model, stage)
@@ -278,26 +279,7 @@ def finetune(
         model.decoder.train()
         lam = config.lambda_clip(epoch)
         torch.manual_seed(config.seed * 100_003 + epoch)  # dropout draws: identical whether resumed or not
-        sums: dict[str, float] = {}
-        batches = sampler.epoch(epoch, config.batch_size)
-        optimizer.zero_grad(set_to_none=True)
-        for b, idx in enumerate(batches):
-            batch = make_batch(data, inputs, idx)
-            with autocast:
-                losses = compute_losses(
-                    model, batch, parts.texts, weights=config.weights, lambda_clip=lam, perceptual=perceptual,
-                    full=stage >= 2, target_size=parts.decoder_cfg.image_size,
-                )  # fmt: skip
-            (losses["total"] / config.grad_accumulation).backward()
-            if (b + 1) % config.grad_accumulation == 0 or b + 1 == len(batches):
-                trainable = [p for p in model.parameters() if p.requires_grad]
-                torch.nn.utils.clip_grad_norm_(trainable, config.max_grad_norm)
-                optimizer.step()
-                scheduler.step()
-                optimizer.zero_grad(set_to_none=True)
-            for k, v in loss_items(losses).items():
-                sums[k] = sums.get(k, 0.0) + v
-        metrics = {k: v / len(batches) for k, v in sums.items()}
+        metrics = step.epoch(data, inputs, sampler.epoch(epoch, config.batch_size), stage, lam)
         record = {"epoch": epoch + 1, "stage": stage, "lambda_clip": lam, "lr": scheduler.get_last_lr()[0], **metrics}
         history.append(record)
         seconds = seconds_before + time.perf_counter() - t0
@@ -309,6 +291,39 @@ def finetune(
     bar.close()
     _write_final(out, model, parts, meta, history, perceptual, seconds_before + time.perf_counter() - t0)
     return out
+
+
+class _Step:
+    """What one epoch of :func:`finetune` updates and with which settings."""
+
+    def __init__(self, model: Any, parts: Any, config: FinetuneConfig, optimizer: Any, scheduler: Any,
+                 perceptual: Any, autocast: Any) -> None:  # fmt: skip
+        self.model, self.parts, self.config = model, parts, config
+        self.optimizer, self.scheduler, self.perceptual, self.autocast = optimizer, scheduler, perceptual, autocast
+
+    def epoch(self, data: Any, inputs: Any, batches: list[Any], stage: int, lam: float) -> dict[str, float]:
+        """One epoch's batches (gradients accumulated over ``grad_accumulation`` batches, clipped, one scheduler
+        step per optimizer step); returns the mean of each loss over the batches."""
+        config, optimizer = self.config, self.optimizer
+        sums: dict[str, float] = {}
+        optimizer.zero_grad(set_to_none=True)
+        for b, idx in enumerate(batches):
+            batch = make_batch(data, inputs, idx)
+            with self.autocast:
+                losses = compute_losses(
+                    self.model, batch, self.parts.texts, weights=config.weights, lambda_clip=lam,
+                    perceptual=self.perceptual, full=stage >= 2, target_size=self.parts.decoder_cfg.image_size,
+                )  # fmt: skip
+            (losses["total"] / config.grad_accumulation).backward()
+            if (b + 1) % config.grad_accumulation == 0 or b + 1 == len(batches):
+                trainable = [p for p in self.model.parameters() if p.requires_grad]
+                torch.nn.utils.clip_grad_norm_(trainable, config.max_grad_norm)
+                optimizer.step()
+                self.scheduler.step()
+                optimizer.zero_grad(set_to_none=True)
+            for k, v in loss_items(losses).items():
+                sums[k] = sums.get(k, 0.0) + v
+        return {k: v / len(batches) for k, v in sums.items()}
 
 
 # --- files -----------------------------------------------------------------------------------------------------
