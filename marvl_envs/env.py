@@ -10,10 +10,12 @@ Example:
 
 from __future__ import annotations
 
+import dataclasses
 import inspect
 import os
 from collections.abc import Mapping
 from dataclasses import dataclass
+from types import MappingProxyType
 from typing import TYPE_CHECKING, Any
 
 import gymnasium as gym
@@ -21,21 +23,31 @@ import numpy as np
 from gymnasium import spaces
 
 from marvl_envs import catalog
-from marvl_envs.backends import SimOptions, backend
-from marvl_envs.compose import build_encoder, build_vlm_reward, make_adapter
+from marvl_envs.backends import Backend, SimOptions, backend
+from marvl_envs.compose import (
+    EnvParts,
+    SimFactory,
+    build_encoder,
+    build_vlm_reward,
+    check_backend,
+    check_encoder,
+    check_reward_model,
+    check_reward_options,
+    check_sim,
+    make_adapter,
+)
 from marvl_envs.errors import MarvlInputError, unknown_choice, unknown_option
 from marvl_envs.registry import REWARD_PARAMS, camera_from_mapping
 from marvl_envs.reward.modes import RewardMode, get_mode, resolve_params
 from marvl_envs.reward.pipeline import StageEmbeddings
 from marvl_envs.reward.shaping import Shaping, check_task_reward, task_reward_of
 from marvl_envs.reward.state import StateReward, task_progress
-from marvl_envs.reward.vlm import FrameSetup
+from marvl_envs.reward.vlm import FrameSetup, VlmReward
 from marvl_envs.sim.base import SimAdapter
-from marvl_envs.specs import GOAL_MODES, GOAL_OBSERVATIONS, LAYOUTS, RENDER_QUALITIES, CameraSpec, SuiteSpec
+from marvl_envs.specs import GOAL_MODES, GOAL_OBSERVATIONS, LAYOUTS, RENDER_QUALITIES, CameraSpec, SuiteSpec, TaskSpec
 
 if TYPE_CHECKING:
     from marvl_envs.encoders import Encoder
-    from marvl_envs.reward.vlm import VlmReward
 
 INVALID_ACTION_POLICIES = ("raise", "clip")
 
@@ -132,7 +144,8 @@ class MarvlEnv(gym.Env):
     """A manipulation task that renders its own camera and returns the MARVL reward.
 
     Args:
-        task: registry task name, e.g. ``"drawer-open"``.
+        task: registry task name, e.g. ``"drawer-open"``, or a :class:`~marvl_envs.specs.TaskSpec` (one the
+            registry lacks takes its name's place in this env's registry; its suite must be there).
         camera: a camera name declared for the task's suite, or an inline pose as a dict
             (``{"position": [...], "lookat": [...], "fovy": 45}`` for MuJoCo, ``{"target": [...],
             "distance": 1, "yaw": 90, "pitch": -30}`` for PyBullet). Default: the suite's.
@@ -181,8 +194,23 @@ class MarvlEnv(gym.Env):
         info_embedding: put the frame's image embedding (float32, the backbone's dimension) in ``info["embedding"]``
             at reset and every step (VLM modes; stacked by vector envs), for training-side reward learners;
             the stage texts' and goal images' embeddings are :attr:`stage_embeddings`.
+        parts: what the env would otherwise build from process-wide state, passed in
+            (:class:`marvl_envs.compose.EnvParts`: a registry, a backend entry, a simulator adapter or factory, an
+            encoder, a reward model); each part left out is built as ``gym.make`` builds it. Passed parts are
+            borrowed: the env closes what it built (its simulator, reward model, scratch simulators) and never
+            what it was given. An env with parts does not pickle.
         **reward_params: ``rho``, ``alpha``, ``quantile``, ``kappa``, ``stage_threshold``,
             ``patience``, ``calibration_steps``.
+
+    Example (parts passed in; nothing process-wide is read for them or changed):
+        >>> from marvl_envs.compose import EnvParts, make_adapter
+        >>> from marvl_envs import catalog
+        >>> reg = catalog.registry()
+        >>> sim = make_adapter(reg.tasks["reach"], reg.camera("reach", None), (64, 64), "fast", "flat")
+        >>> env = MarvlEnv("reach", reward="sparse", image_size=64, parts=EnvParts(registry=reg, sim=sim))
+        >>> env.reset(seed=0)[0].shape
+        (39,)
+        >>> env.close(); sim.close()  # the env closes what it built, the caller what it passed
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 30}  # noqa: RUF012 - gymnasium's convention
@@ -190,7 +218,7 @@ class MarvlEnv(gym.Env):
 
     def __init__(
         self,
-        task: str,
+        task: str | TaskSpec,
         camera: str | Mapping[str, Any] | None = None,
         *,
         reward: str | None = None,
@@ -215,19 +243,22 @@ class MarvlEnv(gym.Env):
         gamma: float | None = None,
         info_embedding: bool = False,
         id_camera: str | None = None,
+        parts: EnvParts | None = None,
         **reward_params: Any,
     ) -> None:
-        reg = catalog.registry()
+        self._parts = check_parts(parts)
         suite = self._resolve_task(task, camera, id_camera)
         if render_mode not in (None, *self.metadata["render_modes"]):
             raise unknown_choice("render_mode", render_mode, self.metadata["render_modes"])
         self.render_mode = render_mode
         quality = render_quality or suite.render_quality
-        _check_options(suite, render_quality, quality, invalid_action, goal_mode, terminate_on_success, calibration)
+        _check_options(self._backend, render_quality, quality, invalid_action, goal_mode, terminate_on_success,
+                       calibration)  # fmt: skip
         _check_reward_params(reward_params)
-        # what pickling rebuilds the env from (see __getstate__)
+        # what pickling rebuilds the env from (see __getstate__); a task spec the registry holds pickles by name
+        task_arg = task if self._own_task_spec else self.task_spec.name
         self._init_kwargs = dict(
-            task=task, camera=camera, reward=reward, backbone=backbone, render_mode=render_mode,
+            task=task_arg, camera=camera, reward=reward, backbone=backbone, render_mode=render_mode,
             render_quality=render_quality, image_size=image_size, observation=observation,
             goal_observation=goal_observation, layout=layout, layout_seed=layout_seed,
             pybullet_renderer=pybullet_renderer, terminate_on_success=terminate_on_success,
@@ -241,36 +272,47 @@ class MarvlEnv(gym.Env):
         self.sim_render_quality, self.observation_form = quality, observation
         self._set_layout(suite, goal_observation, layout, layout_seed)
         self.pybullet_renderer = pybullet_renderer
-        self.mode: RewardMode = get_mode(reward or reg.reward.get("mode", "marvl"))  # before building a simulator
+        self.mode: RewardMode = self._resolve_mode(reward)  # before building a simulator
         self.task_reward = check_task_reward(task_reward)
         self.info_embedding = check_info_embedding(info_embedding, self.mode)
         self.shaping = Shaping.of(shaping, gamma, self.mode)
-        encoder = None
-        if self.mode.uses_vlm:  # built first: "auto" renders at the size the encoder consumes
-            encoder = build_encoder(backbone, device=device, precision=precision, runtime=runtime)
+        if self._parts.reward_model is not None:
+            options = dict(backbone=backbone, goal_mode=goal_mode, calibration=calibration, device=device,
+                           precision=precision, runtime=runtime, **reward_params)  # fmt: skip
+            check_reward_options(self._parts.reward_model, self.mode, options)
+        # built first: "auto" renders at the size the encoder consumes
+        encoder, backbone = self._resolve_encoder(backbone, device, precision, runtime)
         self._build_adapter(suite, requested_size, encoder, quality, observation)
-
-        self.reward_model = None
-        if self.mode.uses_vlm:
-            assert encoder is not None
-            self.reward_model = self._build_vlm_reward(encoder, backbone, goal_mode, calibration, reward_params)
-            self.params = self.reward_model.params
-        else:
-            self.params = resolve_params(reg.reward, self.task_spec.reward, reward_params)  # no backbone here
-        self.state_reward = self._build_state_reward(suite, task, calibration)
+        self._build_rewards(encoder, backbone, goal_mode, calibration, reward_params)
         self._potential = 0.0  # potential-based shaping: the previous state's r_vlm
         self._frame: np.ndarray | None = None
         self._steps = 0
         self._needs_reset = True
 
     # --- construction helpers ----------------------------------------------------------------------------------
-    def _resolve_task(self, task: str, camera: str | Mapping[str, Any] | None, id_camera: str | None) -> SuiteSpec:
-        """Set :attr:`task_spec` and :attr:`camera_spec`; returns the task's suite."""
-        reg = catalog.registry()
-        if task not in reg.tasks:
+    def _resolve_task(
+        self, task: str | TaskSpec, camera: str | Mapping[str, Any] | None, id_camera: str | None
+    ) -> SuiteSpec:
+        """Set the registry and backend entry the env reads, :attr:`task_spec` and :attr:`camera_spec`; returns
+        the task's suite."""
+        reg = self._parts.registry or catalog.registry()
+        self._own_task_spec = False  # a task spec of the caller's own, not the registry's
+        if isinstance(task, TaskSpec):
+            if task.suite not in reg.suites:
+                raise MarvlInputError(
+                    f"task {task.name!r}: its suite {task.suite!r} is not in the registry; pass "
+                    "parts=EnvParts(registry=...) with a registry that declares it"
+                )
+            if reg.tasks.get(task.name) != task:  # a spec of the caller's own takes its name's place, here only
+                reg = dataclasses.replace(reg, tasks=MappingProxyType({**reg.tasks, task.name: task}))
+                self._own_task_spec = True
+            task = task.name
+        if not isinstance(task, str) or task not in reg.tasks:
             raise unknown_choice("task", task, reg.tasks, "see marvl_envs.ENV_IDS or `marvl list`")
+        self._registry = reg
         self.task_spec = reg.tasks[task]
         suite = reg.suites[self.task_spec.suite]
+        self._backend = check_backend(self._parts.backend, suite)
         if id_camera is not None and camera != id_camera:  # the id names a camera, so must the option
             raise MarvlInputError(
                 f"camera={camera!r} conflicts with the env id's camera {id_camera!r}: pass camera=... to the "
@@ -286,7 +328,7 @@ class MarvlEnv(gym.Env):
         if goal_observation is not None and goal_observation not in GOAL_OBSERVATIONS:
             raise unknown_choice("goal_observation", goal_observation, GOAL_OBSERVATIONS)
         self.goal_observation = goal_observation
-        self.layout = _backend_layout(suite.backend, goal_observation, layout, layout_seed)
+        self.layout = _backend_layout(self._backend, goal_observation, layout, layout_seed)
         self.layout_seed = None if layout_seed is None else int(layout_seed)
         self._fixed_episode_seed: int | None = None  # a fixed layout's backend seed once drawn
 
@@ -299,12 +341,77 @@ class MarvlEnv(gym.Env):
         observation: str,
     ) -> None:
         """The frame size, the simulator and what it bounds: spaces and the episode length."""
-        self.image_size = resolve_image_size(requested_size, suite.image_size, encoder)
-        self.sim = self._make_sim(quality, observation)
+        given = self._parts.sim
+        self._owns_sim = not isinstance(given, SimAdapter)  # the env closes what it built, not what it was given
+        if isinstance(given, SimAdapter):
+            options = SimOptions(quality, observation, self.goal_observation, self.pybullet_renderer)
+            check_sim(given, self.task_spec, suite, self.camera_spec, requested_size, options)
+            self.image_size = (int(given.image_size[0]), int(given.image_size[1]))
+            self.sim = given
+        else:
+            self.image_size = resolve_image_size(requested_size, suite.image_size, encoder)
+            self.sim = self._make_sim(quality, observation)
         self.observation_space = self.sim.observation_space
         self.action_space = self.sim.action_space
         declared = self.task_spec.max_episode_steps or suite.max_episode_steps
         self.max_episode_steps = min(declared or self.sim.max_episode_steps, self.sim.max_episode_steps)
+
+    def _resolve_mode(self, reward: str | None) -> RewardMode:
+        """The reward mode: ``reward``, else an injected reward model's, else the registry's default."""
+        model = self._parts.reward_model
+        default = model.mode.name if model is not None else self._registry.reward.get("mode", "marvl")
+        return get_mode(reward or default)
+
+    def _resolve_encoder(
+        self, backbone: str | None, device: str | None, precision: str | None, runtime: str | None
+    ) -> tuple[Encoder | None, str | None]:
+        """The encoder of a VLM mode (None for the others) and the backbone spec it stands for: the injected one
+        (:attr:`EnvParts.encoder`, or an injected VLM reward model's), checked, else the encoder cache's."""
+        model = self._parts.reward_model
+        given = self._parts.encoder or (model.encoder if isinstance(model, VlmReward) else None)
+        if given is not None:
+            return given, check_encoder(given, self.mode, backbone, device, precision, runtime)
+        if not self.mode.uses_vlm:
+            return None, backbone
+        return build_encoder(backbone, device=device, precision=precision, runtime=runtime), backbone
+
+    def _build_rewards(
+        self,
+        encoder: Encoder | None,
+        backbone: str | None,
+        goal_mode: str | None,
+        calibration: str | os.PathLike[str] | None,
+        reward_params: Mapping[str, Any],
+    ) -> None:
+        """Set :attr:`reward_model` (VLM modes), :attr:`state_reward` (state modes) and :attr:`params`: the
+        injected reward model, checked, or ones built from the registry and the options."""
+        given = self._parts.reward_model
+        self._owns_reward_model = given is None
+        if given is not None:
+            try:
+                check_reward_model(given, self.task_spec, self.camera_spec, self._frame_setup(), self._parts.encoder)
+            except MarvlInputError:
+                self.close()  # the simulator it built for this env
+                raise
+        self.reward_model: VlmReward | None = None
+        self.state_reward: StateReward | None = None
+        if isinstance(given, VlmReward):
+            self.reward_model = given
+        elif self.mode.uses_vlm:
+            assert encoder is not None
+            self.reward_model = self._build_vlm_reward(encoder, backbone, goal_mode, calibration, reward_params)
+        if self.reward_model is not None:
+            self.params = self.reward_model.params
+        elif isinstance(given, StateReward):
+            self.params = given.params
+        else:  # no backbone here
+            self.params = resolve_params(self._registry.reward, self.task_spec.reward, reward_params)
+        self.state_reward = given if isinstance(given, StateReward) else self._build_state_reward(calibration)
+
+    def _frame_setup(self) -> FrameSetup:
+        """What the frames the reward sees depend on, as this env renders them (part of the calibration key)."""
+        renderer = getattr(self.sim, "renderer", "tiny")
+        return FrameSetup(self.image_size, self.sim_render_quality, renderer, self._layout_key())
 
     def _build_vlm_reward(
         self,
@@ -319,7 +426,7 @@ class MarvlEnv(gym.Env):
         return build_vlm_reward(
             task=self.task_spec,
             camera=self.camera_spec,
-            frames=FrameSetup(self.image_size, quality, getattr(self.sim, "renderer", "tiny"), self._layout_key()),
+            frames=self._frame_setup(),
             options=SimOptions(quality, self.observation_form, self.goal_observation, self.pybullet_renderer),
             encoder=encoder,
             backbone=backbone,
@@ -327,20 +434,21 @@ class MarvlEnv(gym.Env):
             goal_mode=goal_mode or self.task_spec.goal_mode,
             calibration=calibration,
             overrides=reward_params,
+            registry=self._registry,
+            entry=self._backend,
+            factory=self._sim_factory(),
         )
 
-    def _build_state_reward(
-        self, suite: SuiteSpec, task: str, calibration: str | os.PathLike[str] | None
-    ) -> StateReward | None:
+    def _build_state_reward(self, calibration: str | os.PathLike[str] | None) -> StateReward | None:
         """The reward of a mode computed from the backend's state signals; None for the other modes."""
         if not self.mode.from_state:
             return None
-        available = backend(suite.backend).signals[self.task_spec.backend_task]
+        available = self._backend.signals[self.task_spec.backend_task]
         progress = task_progress(self.task_spec, available)
-        return StateReward(self.mode, self.params, progress, task, calibration)
+        return StateReward(self.mode, self.params, progress, self.task_spec.name, calibration)
 
     def _resolve_camera(self, camera: str | Mapping[str, Any] | None) -> CameraSpec:
-        reg = catalog.registry()
+        reg = self._registry
         suite = self.task_spec.suite
         if camera is None or isinstance(camera, str):
             names = reg.task_cameras(self.task_spec.name)
@@ -349,7 +457,7 @@ class MarvlEnv(gym.Env):
             return reg.camera(self.task_spec.name, camera)
         if isinstance(camera, Mapping):
             spec = camera_from_mapping(suite, "inline", dict(camera), "gym.make(camera=...)")
-            entry = backend(reg.suites[suite].backend)
+            entry = self._backend
             if spec.kind not in entry.camera_kinds:
                 raise MarvlInputError(
                     f"camera={dict(camera)!r}: a {spec.kind!r} pose does not exist for {entry.name}; give "
@@ -380,7 +488,15 @@ class MarvlEnv(gym.Env):
             observation,
             self.goal_observation,
             self.pybullet_renderer,
+            registry=self._registry,
+            entry=self._backend,
+            factory=self._sim_factory(),
         )
+
+    def _sim_factory(self) -> SimFactory | None:
+        """The injected simulator factory (:attr:`EnvParts.sim`, when not an adapter), or None: the backend's."""
+        given = self._parts.sim
+        return None if given is None or isinstance(given, SimAdapter) else given
 
     # --- gym API -----------------------------------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
@@ -528,16 +644,24 @@ class MarvlEnv(gym.Env):
         return self._frame
 
     def close(self) -> None:
-        if getattr(self, "sim", None) is not None:
+        # what the env built it closes; what it was given (EnvParts) is the caller's to close
+        if getattr(self, "sim", None) is not None and getattr(self, "_owns_sim", True):
             self.sim.close()
         model = getattr(self, "reward_model", None)
-        if model is not None:
+        if model is not None and getattr(self, "_owns_reward_model", True):
             model.close()
 
     # --- pickling (async vector envs, multiprocessing) -----------------------------------------------------------
     def __getstate__(self) -> dict[str, Any]:
         # simulators and models don't pickle; rebuild from the constructor arguments instead
         # the layout a fixed-layout env drew, and its RNG: a copy's next unseeded reset shows the same layout
+        if self._parts.given() or self._own_task_spec:
+            given = self._parts.given() or ["a task spec the registry lacks"]
+            raise MarvlInputError(
+                f"this env was built with parts passed in ({', '.join(given)}), which are the caller's: it does not "
+                "pickle. Build it in the process that uses it (e.g. in the function an AsyncVectorEnv calls), or "
+                "make it from its id"
+            )
         state: dict[str, Any] = {
             "init_kwargs": self._init_kwargs,
             "fixed_episode_seed": self._fixed_episode_seed,
@@ -570,7 +694,7 @@ def check_info_embedding(info_embedding: Any, mode: RewardMode) -> bool:
 
 
 def _check_options(
-    suite: SuiteSpec,
+    entry: Backend,
     render_quality: str | None,
     quality: str,
     invalid_action: str,
@@ -581,7 +705,7 @@ def _check_options(
     """Refuse MarvlEnv options of a wrong value or type before anything is built (``quality``: the one used)."""
     if quality not in RENDER_QUALITIES:
         raise unknown_choice("render_quality", quality, RENDER_QUALITIES)
-    backend(suite.backend).check_render_quality(render_quality)
+    entry.check_render_quality(render_quality)
     if invalid_action not in INVALID_ACTION_POLICIES:
         raise unknown_choice("invalid_action", invalid_action, INVALID_ACTION_POLICIES)
     if goal_mode is not None and goal_mode not in GOAL_MODES:
@@ -612,23 +736,37 @@ def layout_for(env_id: str, goal_observation: str | None = None, layout: str | N
     """
     if env_id not in catalog.env_ids():
         raise unknown_choice("env id", env_id, catalog.env_ids(), "see marvl_envs.ENV_IDS or `marvl list`")
-    return _backend_layout(catalog.id_backend(env_id), goal_observation, layout, None)
+    return _backend_layout(backend(catalog.id_backend(env_id)), goal_observation, layout, None)
 
 
-def _backend_layout(backend_name: str, goal_observation: str | None, layout: str | None, layout_seed: Any) -> str:
+def _backend_layout(entry: Backend, goal_observation: str | None, layout: str | None, layout_seed: Any) -> str:
     """:func:`resolve_layout` with an unset goal observation read as the backend's default (the first it
     offers: Meta-World hidden, the others visible), for MarvlEnv and :func:`layout_for` alike."""
-    return resolve_layout(goal_observation or backend(backend_name).goal_observations[0], layout, layout_seed)
+    return resolve_layout(goal_observation or entry.goal_observations[0], layout, layout_seed)
+
+
+def check_parts(parts: Any) -> EnvParts:
+    """``parts`` (None: no parts) as :class:`EnvParts`; a clear error for anything else."""
+    if parts is None:
+        return EnvParts()
+    if not isinstance(parts, EnvParts):
+        raise MarvlInputError(f"parts: expected a marvl_envs.compose.EnvParts, got {type(parts).__name__}")
+    if parts.sim is not None and not (isinstance(parts.sim, SimAdapter) or callable(parts.sim)):
+        raise MarvlInputError(
+            f"parts.sim: expected a SimAdapter or a factory of them (e.g. an adapter class's build), got "
+            f"{type(parts.sim).__name__}"
+        )
+    return parts
 
 
 def make_options() -> tuple[str, ...]:
     """The gym.make keyword options MarvlEnv takes, read off its signature (so the list cannot drift);
-    ``task`` and ``id_camera`` come from the env id, not the user."""
+    ``task`` and ``id_camera`` come from the env id, not the user, and ``parts`` are objects, not options."""
     params = inspect.signature(MarvlEnv.__init__).parameters.values()
     return tuple(
         p.name
         for p in params
-        if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY) and p.name not in ("self", "task", "id_camera")
+        if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY) and p.name not in ("self", "task", "id_camera", "parts")
     )
 
 

@@ -24,7 +24,7 @@ from types import MappingProxyType
 from typing import Any
 
 from marvl_envs.backends import BACKENDS as BACKEND_TABLE
-from marvl_envs.backends import PYBULLET_RENDERERS
+from marvl_envs.backends import PYBULLET_RENDERERS, Backend
 from marvl_envs.conditions import Condition, ConditionError
 from marvl_envs.errors import MarvlError, RegistryError, closest_first
 from marvl_envs.progress import ProgressTarget
@@ -93,8 +93,12 @@ class Registry:
             reward_by_backbone=MappingProxyType(dict(self.reward_by_backbone or other.reward_by_backbone)),
         )
 
-    def check(self, where: str = "") -> None:
-        """Cross-file checks: every task's suite and cameras exist, every suite's default camera exists."""
+    def check(self, where: str = "", backends: Mapping[str, Backend] | None = None) -> None:
+        """Cross-file checks: every task's suite and cameras exist, every suite's default camera exists.
+
+        ``backends``: the backend table to check against (default: the process-wide one, with what
+        ``register_backend`` added), e.g. ``{**BACKENDS, "mine": entry}`` for a plugin backend not registered."""
+        table = BACKEND_TABLE if backends is None else backends
         for suite in self.suites.values():
             if suite.default_camera not in self.cameras.get(suite.name, {}):
                 raise RegistryError(
@@ -118,16 +122,16 @@ class Registry:
                         f"{task.source}: tasks.{task.name}.cameras: unknown camera {camera_name!r}; "
                         f"declared for {task.suite}: {declared}"
                     )
-            _check_task_signals(task, self.suites[task.suite].backend)
+            _check_task_signals(task, self.suites[task.suite].backend, table)
             steps = task.max_episode_steps or self.suites[task.suite].max_episode_steps
-            entry = BACKEND_TABLE[self.suites[task.suite].backend]
+            entry = table[self.suites[task.suite].backend]
             if steps is not None and entry.max_episode_steps is not None and steps > entry.max_episode_steps:
                 raise RegistryError(
                     f"{task.source}: tasks.{task.name}.max_episode_steps: {steps} is more than the backend "
                     f"allows ({entry.max_episode_steps}: {entry.label} refuses to step past it)"
                 )
         for suite_name, cams in self.cameras.items():
-            kinds = BACKEND_TABLE[self.suites[suite_name].backend].camera_kinds
+            kinds = table[self.suites[suite_name].backend].camera_kinds
             for cam in cams.values():
                 if cam.kind not in kinds:
                     raise RegistryError(
@@ -165,8 +169,8 @@ class Registry:
         return self.cameras[spec.suite][name or self.default_camera(task)]
 
 
-def load_file(path: str | Path) -> Registry:
-    """Parse and validate one registry file (no cross-file checks)."""
+def load_file(path: str | Path, backends: Mapping[str, Backend] | None = None) -> Registry:
+    """Parse and validate one registry file (no cross-file checks); ``backends`` as for :meth:`Registry.check`."""
     path = Path(path)
     where = str(path)
     try:
@@ -188,7 +192,8 @@ def load_file(path: str | Path) -> Registry:
     _expect(top_by_backbone, dict, where, "reward.by_backbone", "a table keyed by backbone spec")
     reward = _parse_reward(reward_entry, where, "reward") if "reward" in data else {}
     reward_by_backbone = _parse_by_backbone(top_by_backbone, where, "reward.by_backbone")
-    suites = {name: _parse_suite(name, entry, where) for name, entry in data.get("suites", {}).items()}
+    table = BACKEND_TABLE if backends is None else backends
+    suites = {name: _parse_suite(name, entry, where, table) for name, entry in data.get("suites", {}).items()}
     cameras: dict[str, dict[str, CameraSpec]] = {}
     for suite, cams in data.get("cameras", {}).items():
         _expect(cams, dict, where, f"cameras.{suite}", "a table of cameras")
@@ -197,14 +202,20 @@ def load_file(path: str | Path) -> Registry:
     return Registry(suites=suites, cameras=cameras, tasks=tasks, reward=reward, reward_by_backbone=reward_by_backbone)
 
 
-def load_files(paths: Iterable[str | Path], base: Registry | None = None) -> Registry:
-    """Load several files on top of ``base`` and run the cross-file checks; all or nothing."""
+def load_files(
+    paths: Iterable[str | Path], base: Registry | None = None, backends: Mapping[str, Backend] | None = None
+) -> Registry:
+    """Load several files on top of ``base`` and run the cross-file checks; all or nothing.
+
+    ``backends``: the backend table the files are checked against (default: the process-wide one). A registry of
+    a backend kept out of that table (a test's fake, a plugin's) loads with ``backends={**BACKENDS, name: entry}``
+    and goes to an env with ``EnvParts(registry=..., backend=entry)`` (:class:`marvl_envs.compose.EnvParts`)."""
     registry = base or Registry()
     last = ""
     for path in paths:
         last = str(path)
-        registry = registry.merge(load_file(path), where=last)
-    registry.check(last)
+        registry = registry.merge(load_file(path, backends), where=last)
+    registry.check(last, backends)
     return registry
 
 
@@ -302,7 +313,7 @@ def _check_backbone_key(spec: str, where: str, entry: str) -> None:
         ) from None
 
 
-def _parse_suite(name: str, entry: Mapping[str, Any], where: str) -> SuiteSpec:
+def _parse_suite(name: str, entry: Mapping[str, Any], where: str, backends: Mapping[str, Backend]) -> SuiteSpec:
     entry_name = f"suites.{name}"
     allowed = {
         "backend": str,
@@ -319,7 +330,7 @@ def _parse_suite(name: str, entry: Mapping[str, Any], where: str) -> SuiteSpec:
         raise RegistryError(f"{where}: {entry_name}.image_size: expected two integers >= 16, got {size}")
     return SuiteSpec(
         name=name,
-        backend=_choice(entry["backend"], BACKEND_TABLE, where, f"{entry_name}.backend"),  # live: plugins add
+        backend=_choice(entry["backend"], backends, where, f"{entry_name}.backend"),  # the live table: plugins add
         default_camera=entry["default_camera"],
         image_size=(int(size[0]), int(size[1])),
         render_quality=_choice(
@@ -499,9 +510,9 @@ def _parse_task(name: str, entry: Mapping[str, Any], path: Path) -> TaskSpec:
     )
 
 
-def _check_task_signals(task: TaskSpec, backend: str) -> None:
+def _check_task_signals(task: TaskSpec, backend: str, backends: Mapping[str, Backend]) -> None:
     try:
-        available = backend_signals(backend, task.backend_task)
+        available = backend_signals(backend, task.backend_task, backends)
     except ConditionError as exc:
         raise RegistryError(f"{task.source}: tasks.{task.name}.backend_task: {exc}") from None
     for i, stage in enumerate(task.stages):
@@ -516,9 +527,9 @@ def _check_task_signals(task: TaskSpec, backend: str) -> None:
             raise RegistryError(f"{task.source}: {exc}") from None
 
 
-def backend_signals(backend: str, backend_task: str) -> frozenset[str]:
+def backend_signals(backend: str, backend_task: str, backends: Mapping[str, Backend] | None = None) -> frozenset[str]:
     """Signal names a backend reports for a task, from the backend table's data (no simulator is imported)."""
-    entry = BACKEND_TABLE[backend]
+    entry = (BACKEND_TABLE if backends is None else backends)[backend]
     if backend_task not in entry.signals:
         raise ConditionError(
             f"unknown {entry.label} task {backend_task!r}; valid: {closest_first(backend_task, entry.signals)[:8]}"

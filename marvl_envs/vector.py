@@ -26,7 +26,10 @@ from gymnasium.envs.registration import EnvSpec
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space, concatenate, create_empty_array
 
+from marvl_envs.compose import EnvParts
 from marvl_envs.env import MarvlEnv, SimStep
+from marvl_envs.errors import MarvlInputError
+from marvl_envs.sim.base import SimAdapter
 
 
 def share_calibrator(envs: list[MarvlEnv]) -> None:
@@ -74,6 +77,7 @@ class MarvlVectorEnv(VectorEnv):
         self.stage_seconds: dict[str, float] = {}
 
     def _make_envs(self, num_envs: int, env_kwargs: dict[str, Any]) -> list[MarvlEnv]:
+        check_shared_parts(env_kwargs.get("parts"), num_envs)
         return [MarvlEnv(**env_kwargs) for _ in range(num_envs)]
 
     def _step_simulations(self, actions: dict[int, Any]) -> dict[int, SimStep]:
@@ -206,6 +210,19 @@ class MarvlVectorEnv(VectorEnv):
             env.close()
 
 
+def check_shared_parts(parts: EnvParts | None, num_envs: int) -> None:
+    """Refuse parts that ``num_envs`` sub-envs cannot share (one simulator adapter, one reward model); the
+    registry, a backend entry, a simulator factory and an encoder are shared, as the encoder cache's is."""
+    if parts is None or num_envs == 1:
+        return
+    for name, one in (("sim", isinstance(parts.sim, SimAdapter)), ("reward_model", parts.reward_model is not None)):
+        if one:
+            raise MarvlInputError(
+                f"parts.{name} is one object, and {num_envs} sub-envs cannot share it: pass a factory as parts.sim "
+                "(e.g. the adapter class's build), leave the reward model to the env, or use num_envs=1"
+            )
+
+
 _VECTOR_KWARGS = ("num_envs", "num_workers", "vectorization_mode", "vector_kwargs", "wrappers")
 
 
@@ -245,6 +262,13 @@ class MarvlWorkerVectorEnv(MarvlVectorEnv):
     def _make_envs(self, num_envs: int, env_kwargs: dict[str, Any]) -> list[MarvlEnv]:
         from marvl_envs.vector_workers import make_worker_envs
 
+        parts = env_kwargs.get("parts")
+        kept = [] if parts is None else [p for p in parts.given() if p != "encoder"]
+        if kept:  # the workers build their simulators from the built-in registry and backend table
+            raise MarvlInputError(
+                f"parts ({', '.join(kept)}) do not reach render workers, which build their simulators from the "
+                "built-in registry and backend table: use num_workers=0, or pass only an encoder"
+            )
         return list(make_worker_envs(self.pool, env_kwargs))
 
     def _step_simulations(self, actions: dict[int, Any]) -> dict[int, SimStep]:
@@ -278,6 +302,7 @@ def make_vector_env(num_envs: int = 1, num_workers: int = 0, **kwargs: Any) -> M
 __all__ = [
     "MarvlVectorEnv",
     "MarvlWorkerVectorEnv",
+    "check_shared_parts",
     "make_vector_env",
     "share_calibrator",
     "single_env_spec",
