@@ -160,7 +160,7 @@ def _registry_per_module():
 
     The registry is process-global; without this, a camera one module adds to the Meta-World suite makes
     every later module see a camera variant with no goal images (results would depend on test order). The
-    state at the module's start is kept, so what collection registered (the fake backend) stays."""
+    state at the module's start is kept, so what collection registered stays."""
     registry, ids = catalog._registry, dict(catalog._env_ids)
     yield
     with catalog._lock:

@@ -2,7 +2,9 @@
 
 It is also the proof of the architecture's claim: a backend is one ``SimAdapter`` module + one
 ``marvl_envs.backends.Backend`` entry + registry TOML (``fake_backend/fake.toml``); nothing else in the
-package knows about it. ``install()`` registers it once per process and returns the new env ids.
+package knows about it. :func:`env_parts` passes it to an env (``MarvlEnv(..., parts=env_parts())``) without
+changing any process-wide table; ``install()`` registers it (once per process, for the tests of registration
+itself) and returns the new env ids.
 """
 
 from __future__ import annotations
@@ -16,7 +18,10 @@ import numpy as np
 from gymnasium import spaces
 
 import marvl_envs
-from marvl_envs.backends import Backend, SimOptions, register_backend
+from marvl_envs import catalog
+from marvl_envs.backends import BACKENDS, Backend, SimOptions, register_backend
+from marvl_envs.compose import EnvParts
+from marvl_envs.registry import Registry, load_files
 from marvl_envs.sim.base import SimAdapter
 from marvl_envs.specs import CameraSpec, SuiteSpec, TaskSpec
 
@@ -105,6 +110,17 @@ class DotAdapter(SimAdapter):
     def set_state(self, state: Any) -> None:
         pos, goal, self.steps = state
         self.pos, self.goal = pos.copy(), goal.copy()
+
+
+def registry() -> Registry:
+    """The built-in registry plus the fake suite, checked against the backend table plus the fake backend; the
+    process-wide registry and table are left as they are."""
+    return load_files([TOML], base=catalog.registry(), backends={**BACKENDS, BACKEND.name: BACKEND})
+
+
+def env_parts(**parts: Any) -> EnvParts:
+    """The parts that make a fake env without registering anything: its registry and backend entry (+ ``parts``)."""
+    return EnvParts(registry=registry(), backend=BACKEND, **parts)
 
 
 def install() -> list[str]:

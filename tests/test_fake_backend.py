@@ -1,7 +1,10 @@
 """The glue (MarvlEnv, VlmReward, vector envs, calibration) on a fake numpy backend: no MuJoCo, no PyBullet.
 
 ``tests/fake_sim.py`` adds a backend the way a new suite would (an adapter module, a backend-table entry,
-a registry file), so these tests also check that nothing else in the package needs to know about it.
+a registry file), so these tests also check that nothing else in the package needs to know about it. The envs
+get the fake as injected parts (``MarvlEnv(..., parts=env_parts())``: its registry and backend entry), so this
+process's backend table and registry stay as they are; registering it (``register_backend``, ``register_file``,
+``gym.make`` by id) is tested in a fresh interpreter.
 """
 
 from __future__ import annotations
@@ -12,46 +15,40 @@ import sys
 import textwrap
 from pathlib import Path
 
-import gymnasium as gym
 import numpy as np
 import pytest
-from fake_sim import BACKEND, install
+from fake_sim import env_parts
 from gymnasium.utils.env_checker import check_env
 
-from marvl_envs.errors import MarvlError
-from marvl_envs.sim import register_backend
+from marvl_envs.compose import EnvParts
+from marvl_envs.env import MarvlEnv
+from marvl_envs.vector import MarvlVectorEnv
 
 TINY = "tiny-random"
-ENV_ID = "MARVL-dot-reach-v0"
+TASK = "dot-reach"
 
 
-@pytest.fixture(scope="module", autouse=True)
-def fake_ids() -> list[str]:
-    return install()
-
-
-def test_one_adapter_one_table_entry_and_a_registry_file_make_ids(fake_ids):
-    assert set(fake_ids) == {ENV_ID, "MARVL-dot-reach-top-v0", "MARVL-dot-reach-turned-v0"}
-    with pytest.raises(MarvlError, match="already in the table"):
-        register_backend(BACKEND)
+@pytest.fixture(scope="module")
+def parts() -> EnvParts:
+    return env_parts()
 
 
 @pytest.mark.parametrize("reward", ["sparse", "dense", "marvl", "clip"])
-def test_fake_ids_pass_gymnasiums_env_checker(reward):
-    env = gym.make(ENV_ID, reward=reward, backbone=TINY, calibration_steps=5)
+def test_fake_envs_pass_gymnasiums_env_checker(parts, reward):
+    env = MarvlEnv(TASK, reward=reward, backbone=TINY, calibration_steps=5, parts=parts)
     try:
-        check_env(env.unwrapped, skip_render_check=True)
+        check_env(env, skip_render_check=True)
     finally:
         env.close()
 
 
-def test_episode_goals_come_from_the_fake_oracle_and_the_stages_advance():
-    env = gym.make(ENV_ID, backbone=TINY, reward="marvl", calibration_steps=5, stage_threshold=-1.0, patience=1)
+def test_episode_goals_come_from_the_fake_oracle_and_the_stages_advance(parts):
+    env = MarvlEnv(TASK, backbone=TINY, reward="marvl", calibration_steps=5, stage_threshold=-1.0, patience=1,
+                   parts=parts)  # fmt: skip
     try:
         _, info = env.reset(seed=1)
         assert info["goal_source"] == "episode" and info["episode_goals_reached"] == 2
-        sim = env.unwrapped.sim
-        oracle = sim.make_oracle()
+        oracle = env.sim.make_oracle()
         stages, success = [], False
         for _ in range(40):
             _, _, terminated, truncated, info = env.step(oracle())
@@ -64,12 +61,12 @@ def test_episode_goals_come_from_the_fake_oracle_and_the_stages_advance():
         env.close()
 
 
-def test_the_vector_env_matches_single_envs_step_for_step():
-    kw = dict(backbone=TINY, reward="marvl", calibration_steps=5)
-    vec = gym.make_vec(ENV_ID, num_envs=2, **kw)
-    singles = [gym.make(ENV_ID, **kw) for _ in range(2)]
+def test_the_vector_env_matches_single_envs_step_for_step(parts):
+    kw = dict(backbone=TINY, reward="marvl", calibration_steps=5, parts=parts)
+    vec = MarvlVectorEnv(num_envs=2, task=TASK, **kw)
+    singles = [MarvlEnv(TASK, **kw) for _ in range(2)]
     # a vector env gates with one threshold: the single envs share one calibrator too (stepped in the same order)
-    singles[1].unwrapped.reward_model.share_calibrator(singles[0].unwrapped.reward_model)
+    singles[1].reward_model.share_calibrator(singles[0].reward_model)
     try:
         obs_v, _ = vec.reset(seed=[3, 4])
         obs_s = [s.reset(seed=seed)[0] for s, seed in zip(singles, (3, 4), strict=True)]
@@ -86,9 +83,9 @@ def test_the_vector_env_matches_single_envs_step_for_step():
             s.close()
 
 
-def test_cameras_of_the_fake_backend_see_different_pictures():
-    top = gym.make("MARVL-dot-reach-top-v0", reward="sparse", render_mode="rgb_array")
-    turned = gym.make("MARVL-dot-reach-turned-v0", reward="sparse", render_mode="rgb_array")
+def test_cameras_of_the_fake_backend_see_different_pictures(parts):
+    top = MarvlEnv(TASK, "top", reward="sparse", render_mode="rgb_array", parts=parts)
+    turned = MarvlEnv(TASK, "turned", reward="sparse", render_mode="rgb_array", parts=parts)
     try:
         top.reset(seed=2)
         turned.reset(seed=2)
@@ -99,27 +96,57 @@ def test_cameras_of_the_fake_backend_see_different_pictures():
         turned.close()
 
 
+def run_with_fake_sim(code: str) -> subprocess.CompletedProcess[str]:
+    here = str(Path(__file__).parent)
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([here, os.environ.get("PYTHONPATH", "")])}
+    return subprocess.run(
+        [sys.executable, "-c", textwrap.dedent(code)], capture_output=True, text=True, env=env, timeout=300
+    )
+
+
 def test_the_glue_runs_without_any_simulator_imported():
-    code = textwrap.dedent(
+    out = run_with_fake_sim(
         """
         import sys
-        import gymnasium as gym
-        from fake_sim import install
-        install()
-        env = gym.make("MARVL-dot-reach-v0", backbone="tiny-random", reward="marvl", calibration_steps=3)
+        from fake_sim import env_parts
+        from marvl_envs.env import MarvlEnv
+        from marvl_envs.vector import MarvlVectorEnv
+        parts = env_parts()
+        env = MarvlEnv("dot-reach", backbone="tiny-random", reward="marvl", calibration_steps=3, parts=parts)
         env.reset(seed=0)
         for _ in range(5):
             env.step(env.action_space.sample())
         env.close()
-        vec = gym.make_vec("MARVL-dot-reach-v0", num_envs=2, backbone="tiny-random", calibration_steps=3)
+        vec = MarvlVectorEnv(2, task="dot-reach", backbone="tiny-random", calibration_steps=3, parts=parts)
         vec.reset(seed=0)
         vec.step(vec.action_space.sample())
         vec.close()
         print([m for m in ("mujoco", "metaworld", "pybullet", "panda_gym") if m in sys.modules])
         """
     )
-    here = str(Path(__file__).parent)
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([here, os.environ.get("PYTHONPATH", "")])}
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip().splitlines()[-1] == "[]"
+
+
+def test_one_adapter_one_table_entry_and_a_registry_file_make_ids():
+    """Registered (a plugin's way: register_backend, then register_file), the fake has gym ids like any suite."""
+    out = run_with_fake_sim(
+        """
+        import gymnasium as gym
+        from fake_sim import BACKEND, install
+        from marvl_envs.backends import register_backend
+        print(sorted(install()))
+        try:
+            register_backend(BACKEND)
+        except ValueError as e:
+            print("refused:", e)
+        env = gym.make("MARVL-dot-reach-turned-v0", reward="sparse")
+        print(env.reset(seed=0)[0].shape)
+        env.close()
+        """
+    )
+    assert out.returncode == 0, out.stderr
+    ids, refused, shape = out.stdout.strip().splitlines()[-3:]
+    assert ids == str(sorted(["MARVL-dot-reach-v0", "MARVL-dot-reach-top-v0", "MARVL-dot-reach-turned-v0"]))
+    assert refused.startswith("refused:") and "already in the table" in refused
+    assert shape == "(4,)"

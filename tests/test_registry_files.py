@@ -247,7 +247,7 @@ def test_unknown_backend(write_registry):
         f'[cameras.{suite}.c]\nkind = "pose"\nposition = [1, 0, 1]\nlookat = [0, 0, 0]\n'
     )
     message = assert_rejected(write_registry(text), f"suites.{suite}.backend", "'isaac'")
-    # the backend table's names (tests/fake_sim.py may have added its fake backend in this process)
+    # the backend table's names (a plugin's register_backend would add to them)
     assert set(listed_after(message, "expected one of")) == set(BACKENDS) >= {"metaworld", "panda"}
 
 
