@@ -53,6 +53,7 @@ from marvl_envs.errors import (
 from marvl_envs.reward.modes import RewardMode, register_reward_mode
 
 if TYPE_CHECKING:
+    from marvl_envs.compose import EnvParts
     from marvl_envs.env import MarvlEnv
 
 __version__ = "0.1.0"  # the one version source: pyproject.toml reads it ([tool.hatch.version])
@@ -76,7 +77,7 @@ env_id = catalog.env_id
 
 
 # names loaded on first access (module to import), so `import marvl_envs` loads no gymnasium env module
-_LAZY = {"MarvlEnv": "marvl_envs.env"}
+_LAZY = {"MarvlEnv": "marvl_envs.env", "EnvParts": "marvl_envs.compose"}
 
 
 def __getattr__(name: str) -> Any:
@@ -105,6 +106,7 @@ __all__ = [
     "CalibrationStale",
     "ConditionError",
     "DatasetError",
+    "EnvParts",
     "FinetuneError",
     "GoalError",
     "MarvlEnv",

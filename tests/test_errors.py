@@ -201,19 +201,20 @@ def test_the_light_packages_all_resolves_at_run_time(module):
 
 # --- the top level ------------------------------------------------------------------------------------------------
 DOCUMENTED = ["MarvlEnv", "register_backend", "register_backbone_kind", "register_reward_mode", "RewardMode",
-              "register_file", "env_id", "ENV_IDS", "Backend", "MarvlError", "MarvlInputError",
+              "register_file", "env_id", "ENV_IDS", "Backend", "EnvParts", "MarvlError", "MarvlInputError",
               "MarvlRuntimeError"]  # fmt: skip
 
 
 def test_the_top_level_exports_the_documented_names():
     from marvl_envs.backends import Backend, register_backend
+    from marvl_envs.compose import EnvParts
     from marvl_envs.encoders.spec import register_backbone_kind
     from marvl_envs.env import MarvlEnv
     from marvl_envs.reward.modes import RewardMode, register_reward_mode
 
     assert set(DOCUMENTED) <= set(marvl_envs.__all__)
     assert {c.__name__ for c in FAMILY} <= set(marvl_envs.__all__)  # every error class
-    expected = {"MarvlEnv": MarvlEnv, "register_backend": register_backend, "Backend": Backend,
+    expected = {"MarvlEnv": MarvlEnv, "EnvParts": EnvParts, "register_backend": register_backend, "Backend": Backend,
                 "register_backbone_kind": register_backbone_kind, "RewardMode": RewardMode,
                 "register_reward_mode": register_reward_mode}  # fmt: skip
     for name, obj in expected.items():
@@ -226,7 +227,8 @@ def test_the_top_level_exports_the_documented_names():
 def test_import_marvl_envs_stays_light_and_the_lazy_export_resolves():
     code = (
         "import json, sys, marvl_envs\n"
-        "heavy = ('torch', 'mujoco', 'metaworld', 'pybullet', 'panda_gym', 'open_clip', 'marvl_envs.env')\n"
+        "heavy = ('torch', 'mujoco', 'metaworld', 'pybullet', 'panda_gym', 'open_clip', 'marvl_envs.env',\n"
+        "         'marvl_envs.compose')\n"
         "before = [m for m in heavy if m in sys.modules]\n"
         "cls = marvl_envs.MarvlEnv\n"
         "import marvl_envs.env\n"
