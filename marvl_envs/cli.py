@@ -84,13 +84,13 @@ def cmd_render(args: argparse.Namespace) -> int:
     return 0
 
 
-def _parse_options(pairs: Sequence[str] | None) -> dict[str, object]:
+def _parse_options(pairs: Sequence[str] | None, flag: str = "--option") -> dict[str, object]:
     """``KEY=VALUE`` gym.make options; values parsed as int, float, true/false, else kept as strings."""
     options: dict[str, object] = {}
     for pair in pairs or ():
         key, sep, raw = pair.partition("=")
         if not sep or not key:
-            raise MarvlInputError(f"--option {pair!r}: expected KEY=VALUE, e.g. --option alpha=0.5")
+            raise MarvlInputError(f"{flag} {pair!r}: expected KEY=VALUE, e.g. {flag} alpha=0.5")
         value: object = raw
         for cast in (int, float):
             try:
@@ -172,6 +172,7 @@ def cmd_eval_reward(args: argparse.Namespace) -> int:
         held_out_cameras=args.held_out_cameras, image_size=args.image_size, render_quality=args.render_quality,
         pybullet_renderer=args.pybullet_renderer, modes=args.modes or DEFAULT_MODES, failure_kinds=kinds,
         noise_sigmas=args.noise_sigmas or DEFAULT_SIGMAS, hover_steps=hover_steps,
+        reward_params=_parse_options(args.param, "--param"),
     )  # fmt: skip
     print(summary_table(result))
     if kinds:
@@ -390,6 +391,10 @@ def _add_eval_reward_parser(sub: argparse._SubParsersAction[argparse.ArgumentPar
     p.add_argument(
         "--pybullet-renderer", choices=PYBULLET_RENDERERS, help="the envs' pybullet_renderer (default: tiny; Panda)"
     )
+    p.add_argument(
+        "--param", action="append", metavar="KEY=VALUE",
+        help="a reward parameter over the registry's for every task (repeatable), e.g. --param kappa=10",
+    )  # fmt: skip
     p.add_argument("--out", type=Path, default=Path("marvl-eval"))
     p.set_defaults(func=cmd_eval_reward)
 

@@ -307,6 +307,12 @@ def test_eval_reward_cli_failure_flags() -> None:
         ["eval-reward", "--failures", "hover", "static", "--noise-sigmas", "0.2", "--modes", "marvl"]
     )
     assert args.failures == ["hover", "static"] and args.noise_sigmas == [0.2] and args.modes == ["marvl"]
+    args = parser.parse_args(["eval-reward", "--param", "kappa=10", "--param", "quantile=0.9"])
+    from marvl_envs.cli import _parse_options
+
+    assert _parse_options(args.param, "--param") == {"kappa": 10, "quantile": 0.9}
+    with pytest.raises(MarvlError, match="--param"):
+        _parse_options(["kappa"], "--param")
 
 
 # --- the state modes (perfect perception) scored by the same evaluation ----------------------------------------------
@@ -352,3 +358,48 @@ def test_marvl_state_hover_pays_the_cts_gate_of_no_progress(state_run: dict[str,
     expected = cts_gate(0.0, theta[1], task["params"]["kappa"])
     assert gate["hovering"] == pytest.approx(expected, abs=0.02)
     assert gate["done"] == pytest.approx(1.0)  # the condition holds: progress 1, far above any threshold
+
+
+def test_state_modes_alone_render_nothing_and_score_the_same(
+    state_run: dict[str, Any], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from marvl_envs.training.evaluation import rollouts
+
+    frames = []
+    add = rollouts.Embedder.add
+    monkeypatch.setattr(rollouts.Embedder, "add", lambda self, *a: (frames.append(a[0]), add(self, *a))[1])
+    alone = evaluate_reward(
+        "tiny-random", ["button-press-topdown"], ["corner2"], [100], tmp_path, modes=["marvl-state", "progress"],
+        calibration_steps=50, random_steps=10, held_out_cameras=[], image_size=64, progress=False,
+        failure_kinds=("hover", "reversed"), hover_steps=5, figures=False, reward_params={"kappa": 10},
+    )  # fmt: skip
+    assert frames == []  # the signals were enough: not one frame rendered and encoded
+    task, before = alone["per_task"]["button-press-topdown"], state_run["per_task"]["button-press-topdown"]
+    assert task["params"]["kappa"] == 10 != before["params"]["kappa"] and alone["reward_params"] == {"kappa": 10}
+    cam = task["failures"]["cameras"]["corner2"]
+    assert math.isnan(cam["stages"]["auprc"])  # no frames: no goal-image stage detection
+    # the ungated progress mode reads no kappa: its curves are the rendering run's
+    lines, lines_before = (
+        task["failures"]["traces"]["corner2"]["lines"],
+        before["failures"]["traces"]["corner2"]["lines"],
+    )
+    assert lines["expert"]["modes"]["progress"] == lines_before["expert"]["modes"]["progress"]
+    # the gated one pays CTS's gate of a zero score at kappa 10 while hovering, on the same threshold
+    from marvl_envs.reward.gating import cts_gate
+
+    theta = task["cameras"]["corner2"]["theta"]["marvl-state"]
+    assert theta == before["cameras"]["corner2"]["theta"]["marvl-state"]
+    hovering = cam["modes"]["marvl-state"]["hover_gate_per_stage"]["1"]["hovering"]
+    assert hovering == pytest.approx(cts_gate(0.0, theta[1], 10.0), abs=0.02)
+
+
+def test_reward_params_are_checked_before_anything_runs(tmp_path: Path) -> None:
+    from marvl_envs.errors import UnknownChoiceError
+
+    with pytest.raises(UnknownChoiceError, match="kapa"):
+        evaluate_reward("tiny-random", ["reach"], None, [100], tmp_path, reward_params={"kapa": 10})
+    with pytest.raises(MarvlError, match="kappa"):
+        evaluate_reward("tiny-random", ["reach"], None, [100], tmp_path, reward_params={"kappa": "steep"})
+    with pytest.raises(MarvlError, match="--calibration-steps"):
+        evaluate_reward("tiny-random", ["reach"], None, [100], tmp_path, reward_params={"calibration_steps": 9})
+    assert not (tmp_path / "eval.json").exists()

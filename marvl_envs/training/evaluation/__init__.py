@@ -19,6 +19,10 @@ pipeline per mode (the env's own ``RewardPipeline`` and stage embeddings):
    VOC, stage-advance precision/recall and goal-similarity AUPRC
    (definitions in :mod:`marvl_envs.training.evaluation.failures`); summary in ``failure_summary``.
 
+The state modes (``marvl-state``, ``progress``: perfect perception) replay the simulator's signals recorded on
+the same rollouts; with only state modes nothing is rendered or encoded, and the frame-based stage detection is
+left out (NaN). ``reward_params`` (``--param``) sets reward parameters over the registry's for every task.
+
 Writes ``out_dir/eval.json`` and PNGs (``curves-<task>.png``, ``spearman.png``, ``switch-<task>.png``,
 ``similarity-<camera>.png``; with failures, ``failures-<task>.png``).
 
@@ -32,7 +36,7 @@ Example:
 from __future__ import annotations
 
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -91,6 +95,7 @@ def evaluate_reward(
     failure_kinds: Sequence[str] = (),
     noise_sigmas: Sequence[float] = DEFAULT_SIGMAS,
     hover_steps: int | None = HOVER_STEPS,
+    reward_params: Mapping[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Evaluate every reward mode of ``backbone`` on ``tasks`` x ``cameras`` x ``seeds``; see the module doc.
 
@@ -112,6 +117,8 @@ def evaluate_reward(
             empty: none, the evaluation as before); the expert and random episodes are the harness's own.
         noise_sigmas: the noisy expert's noise levels (std of the Gaussian added to each action).
         hover_steps: zero-action steps of the hover and stop-short rollouts (None: to the episode limit).
+        reward_params: reward parameters over the registry's for every task (e.g. ``{"kappa": 10}``), as
+            ``gym.make(**reward_params)`` would take them; each task's resolved parameters are in its report.
 
     Returns the dict written to ``out_dir/eval.json``.
     """
@@ -123,6 +130,7 @@ def evaluate_reward(
     _check_request(tasks, seeds, image_size, render_quality, pybullet_renderer)
     kinds = tuple(dict.fromkeys(failure_kinds))
     failures = FailureConfig(kinds, tuple(noise_sigmas), hover_steps) if kinds else None
+    overrides = _checked_reward_params(reward_params)
     _check_calibration_seeds(calibration_seed, calibration_steps, seeds)
     spec = resolve_backbone(backbone)
     encoder = get_encoder(spec, device=device)  # loaded only once every argument has been checked
@@ -132,7 +140,7 @@ def evaluate_reward(
     run = _Run(
         tasks, {t: _cameras_for(t, cameras, held) for t in tasks}, held, seeds, modes, calibration_steps,
         calibration_seed, calibration_episode_steps, random_steps, switch_every, switch_cameras, image_size,
-        render_quality, pybullet_renderer, failures,
+        render_quality, pybullet_renderer, failures, overrides,
     )  # fmt: skip
     result = _report(run, spec, encoder, _score_tasks(run, spec, encoder, progress))
     if failures:
@@ -184,6 +192,18 @@ def _check_request(
         sim_backend.check_render_quality(render_quality)
 
 
+def _checked_reward_params(reward_params: Mapping[str, Any] | None) -> dict[str, Any]:
+    """``reward_params`` checked as the env checks them (names and numbers) before anything runs."""
+    from marvl_envs.errors import MarvlInputError
+    from marvl_envs.reward.modes import resolve_params
+
+    overrides = dict(reward_params or {})
+    if "calibration_steps" in overrides:
+        raise MarvlInputError("reward_params: pass calibration_steps as its own argument (--calibration-steps)")
+    resolve_params(overrides)  # unknown names and non-numbers are refused here, by name
+    return overrides
+
+
 def _check_calibration_seeds(calibration_seed: int, calibration_steps: int, seeds: Sequence[int]) -> None:
     from marvl_envs.errors import MarvlInputError
 
@@ -211,6 +231,7 @@ class _Run:
     render_quality: str | None
     pybullet_renderer: str | None
     failures: FailureConfig | None
+    reward_params: dict[str, Any]
 
     @property
     def scored_modes(self) -> list[str]:
@@ -234,7 +255,7 @@ def _score_tasks(run: _Run, spec: str, encoder: Any, progress: bool) -> dict[str
             # the reward parameters the env would use with this encoder (its calibration key included)
             params = resolve_params(
                 *reg.reward_layers(task, getattr(encoder, "reward_key", spec)),
-                {"calibration_steps": run.calibration_steps},
+                {**run.reward_params, "calibration_steps": run.calibration_steps},
             )
             switch_cycle = list(run.switch_cameras) if run.switch_cameras else list(reg.task_cameras(task))
             with tqdm(desc=task, unit="step", leave=False, disable=not progress) as bar:
@@ -292,6 +313,7 @@ def _report(run: _Run, spec: str, encoder: Any, per_task: dict[str, Any]) -> dic
         "separability": sep,
         "summary": summarise(per_task, run.scored_modes),
         "failures": run.failures.as_dict() if run.failures else None,
+        "reward_params": run.reward_params,
     }
 
 

@@ -479,9 +479,14 @@ def score_camera(reward: CameraReward, encoder: Any, task: TaskSpec, modes: Sequ
     for m in modes:
         out["modes"][m] = mode_metrics(reward, m, task, curves[m], episodes, camera_result)
     out["modes"][reference_mode().name] = dense_metrics(episodes, kinds, camera_result)
-    multi = reward.embeddings.get(True) or stage_embeddings(encoder, task, reward.camera, True)
-    params = reward.params
-    out["stages"] = stage_detection(multi.goals, episodes, reward.camera.name, params.stage_threshold, params.patience)
+    if reward.pipelines:  # the frames were rendered: how the goal images detect the stages' conditions
+        multi = reward.embeddings.get(True) or stage_embeddings(encoder, task, reward.camera, True)
+        params = reward.params
+        out["stages"] = stage_detection(
+            multi.goals, episodes, reward.camera.name, params.stage_threshold, params.patience
+        )
+    else:  # only state modes: nothing rendered, and the state's own stage tracker is exact by construction
+        out["stages"] = {key: math.nan for key in STAGE_METRICS} | {"advances": 0, "reached": 0, "per_stage": []}
     return out, first_seed_trace(curves, episodes)
 
 

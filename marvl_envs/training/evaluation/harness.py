@@ -90,13 +90,14 @@ def evaluate_task(
     """
     reg = catalog.registry()
     env = _evaluation_env(task, encoder, image_size, render_quality, pybullet_renderer)
+    renders = any(not MODES[m].from_state for m in modes)  # state modes read the signals: no frame needed
     try:
         specs = {c: reg.camera(task, c) for c in cameras}
-        every_cam = {c: reg.camera(task, c) for c in dict.fromkeys([*cameras, *switch_cameras])}
+        every_cam = {c: reg.camera(task, c) for c in dict.fromkeys([*cameras, *switch_cameras])} if renders else {}
         rewards = {c: CameraReward(encoder, env.task_spec, specs[c], modes, params) for c in cameras}
 
         # 1. calibration (random actions, shared by every mode: same frames, one pipeline per mode)
-        cams = list(specs.values())
+        cams = list(specs.values()) if renders else []
         steps = params.calibration_steps
         cal = calibration_episodes(env, encoder, cams, steps, calibration_seed, on_step, calibration_episode_steps)
         for c in cameras:
@@ -106,7 +107,7 @@ def evaluate_task(
         cycles = {c: [c, *[s for s in switch_cameras if s != c]] for c in cameras}
         oracle = _oracle_episodes(env, encoder, seeds, every_cam, cameras, cycles, switch_every, on_step)
         # 3. random-policy episodes (seeded like the oracle's layouts, random actions)
-        rand_cams = list(specs.values())
+        rand_cams = cams
         random_eps = [
             run_episode(env, encoder, s, "random", lambda t: rand_cams, random_steps, None, on_step) for s in seeds
         ]
