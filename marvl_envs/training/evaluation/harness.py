@@ -97,7 +97,7 @@ def evaluate_task(
         rewards = {c: CameraReward(encoder, env.task_spec, specs[c], modes, params) for c in cameras}
 
         # 1. calibration (random actions, shared by every mode: same frames, one pipeline per mode)
-        cams = list(specs.values()) if renders else []
+        cams = list(specs.values()) if renders else []  # what calibration, random and failure rollouts render
         steps = params.calibration_steps
         cal = calibration_episodes(env, encoder, cams, steps, calibration_seed, on_step, calibration_episode_steps)
         for c in cameras:
@@ -107,12 +107,11 @@ def evaluate_task(
         cycles = {c: [c, *[s for s in switch_cameras if s != c]] for c in cameras}
         oracle = _oracle_episodes(env, encoder, seeds, every_cam, cameras, cycles, switch_every, on_step)
         # 3. random-policy episodes (seeded like the oracle's layouts, random actions)
-        rand_cams = cams
         random_eps = [
-            run_episode(env, encoder, s, "random", lambda t: rand_cams, random_steps, None, on_step) for s in seeds
+            run_episode(env, encoder, s, "random", lambda t: cams, random_steps, None, on_step) for s in seeds
         ]
         # 4. failure rollouts (noisy, hover, stop-short) from each oracle episode, on the evaluated cameras
-        rolled = failure_rollouts(env, encoder, oracle, rand_cams, failures, on_step) if failures is not None else {}
+        rolled = failure_rollouts(env, encoder, oracle, cams, failures, on_step) if failures is not None else {}
         backend = env.sim.backend_version()
     finally:
         env.close()

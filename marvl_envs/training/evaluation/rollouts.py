@@ -242,6 +242,7 @@ class CameraReward:
 
     def __init__(self, encoder: Any, task: TaskSpec, camera: CameraSpec, modes: Sequence[str], params: RewardParams):
         self.camera, self.params, self.task = camera, params, task
+        self._signals = backend_signals(task)  # what the state modes' progress may read
         frame_modes = [m for m in modes if not MODES[m].from_state]
         kinds = {MODES[m].multi_stage for m in frame_modes}
         self.embeddings = {multi: stage_embeddings(encoder, task, camera, multi) for multi in kinds}
@@ -251,7 +252,7 @@ class CameraReward:
         self.states = {m: self._state_reward(m) for m in modes if MODES[m].from_state}
 
     def _state_reward(self, mode: str, calibrator: OnlineCalibrator | None = None) -> StateReward:
-        progress = task_progress(self.task, backend_signals(self.task))
+        progress = task_progress(self.task, self._signals)
         if calibrator is None:
             calibrator = OnlineCalibrator(self.params.calibration_steps, self.params.quantile, progress.n_stages)
         return StateReward(MODES[mode], self.params, progress, self.task.name, calibrator=calibrator)
@@ -286,8 +287,7 @@ class CameraReward:
 
     def theta(self, mode: str) -> np.ndarray | None:
         if mode in self.states:
-            cal = self.states[mode].calibrator
-            return cal.theta if cal.ready else None
+            return self.states[mode].calibrator.theta  # None until calibrated
         return self.pipelines[mode].theta
 
     def curve(self, mode: str, seq: np.ndarray, fresh: bool = False, all_scores: bool = False) -> Curve:
