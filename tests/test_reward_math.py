@@ -302,3 +302,32 @@ def test_staged_reward_never_drops_at_transition():
     assert staged_reward(1, 4, 0.5) == pytest.approx(0.375)
     with pytest.raises(ValueError, match="stage"):
         staged_reward(3, 3, 0.5)
+
+
+def test_coordinate_mode_pays_nothing_at_a_stage_start_where_tdp_pays_most(rng):
+    """marvl-coordinate scores stage k by c_t from its start (the last goal image) to its goal: a frame that still
+    looks like stage k's start (hovering after stage k-1) earns stage k nothing, where the TDP score of the same
+    frame is its cosine with the stage text, the hover credit the failure evaluation measures."""
+    from marvl_envs.reward.modes import MODES, RewardParams
+    from marvl_envs.reward.pipeline import RewardPipeline, StageEmbeddings
+
+    texts, goals, base = rng.normal(size=(2, D)), rng.normal(size=(2, D)), rng.normal(size=D)
+    # as with real encoders, a stage's goal image is close to its start and its text to both
+    goals[1] = goals[0] + 0.4 * rng.normal(size=D)
+    texts[1] = goals[1] + 0.2 * rng.normal(size=D)
+    emb = StageEmbeddings(texts, goals, base)
+    params = RewardParams(stage_threshold=0.999, patience=2)
+    rewards = {}
+    for name in ("marvl-coordinate", "marvl-no-cts"):
+        pipe = RewardPipeline(MODES[name], params, emb)
+        pipe.reset(rng.normal(size=D))
+        for _ in range(2):  # stage 0's goal held for `patience` steps: the tracker enters stage 1
+            pipe.step(goals[0])
+        assert pipe.tracker.stage == 1, name
+        hover = pipe.step(goals[0])[1]["r_stage"]
+        halfway = pipe.step(0.5 * (goals[0] + goals[1]))[1]["r_stage"]
+        done = pipe.step(goals[1])[1]["r_stage"]
+        rewards[name] = (hover, halfway, done)
+    assert rewards["marvl-coordinate"] == pytest.approx((0.0, 0.5, 1.0))
+    hover, _, done = rewards["marvl-no-cts"]
+    assert hover > 0.5 * done > 0  # the TDP score of the start frame: most of the stage's reward

@@ -19,7 +19,7 @@ from marvl_envs.errors import MarvlError, UnknownChoiceError
 from marvl_envs.reward import modes as M
 from marvl_envs.reward.modes import MODES, SCORE_KINDS, RewardMode, RewardParams, register_reward_mode
 from marvl_envs.reward.pipeline import RewardPipeline, StageEmbeddings
-from marvl_envs.reward.projection import cosine, tdp_score, vlmrm_score
+from marvl_envs.reward.projection import cosine, progress_coordinate, tdp_score, vlmrm_score
 
 DRAWER = "MARVL-drawer-open-v0"
 
@@ -37,6 +37,7 @@ BEFORE = {
     "marvl-no-tdp": (True, True, "cosine", True, False, True, False),
     "marvl-no-stages": (True, False, "tdp", True, False, True, False),
     "marvl-no-cts": (True, True, "tdp", False, False, True, False),
+    "marvl-coordinate": (True, True, "coordinate", False, False, True, False),  # added with the coordinate score
     "marvl-state": (False, True, "progress", True, True, True, False),
     "progress": (False, True, "progress", False, True, True, False),
 }
@@ -64,6 +65,9 @@ def test_score_kinds_are_the_projection_functions_bit_for_bit():
         "tdp": [tdp_score(frame, s, goals[k], texts[k], baseline, 0.8) for k, s in enumerate((first, goals[0]))],
         "vlmrm": [vlmrm_score(frame, texts[k], baseline, 0.8) for k in range(2)],
         "cosine": [cosine(frame, texts[k]) for k in range(2)],
+        "coordinate": [
+            min(1.0, max(0.0, progress_coordinate(frame, s, goals[k]))) for k, s in enumerate((first, goals[0]))
+        ],
     }
     assert {k for k, v in SCORE_KINDS.items() if v.reads == "frame"} == set(old)
     for kind, expected in old.items():

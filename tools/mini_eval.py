@@ -126,6 +126,8 @@ def tracker_stages(goal_sims: np.ndarray, threshold: float, patience: int = 4) -
 
 
 def evaluate(encoder: Any, task_name: str, data: dict, cameras: list[str], threshold: float) -> dict[str, Any]:
+    """Per camera, per episode: the three scores' Spearman with time and the goal-image cosines. The rows keep
+    what ``staged_spearman`` needs to re-score the staged reward at another threshold without encoding again."""
     reg = catalog.registry()
     task = reg.tasks[task_name]
     texts = [s.text for s in task.stages]
@@ -134,26 +136,86 @@ def evaluate(encoder: Any, task_name: str, data: dict, cameras: list[str], thres
     res: dict[str, Any] = {}
     for cam in cameras:
         goals = encoder.encode_images(data["goals"][cam])
+        stage_emb = StageEmbeddings(e_stages, goals, e_base)
         rows = []
         for _seed, ep in data["episodes"].items():
             e = encoder.encode_images(ep["frames"][cam])
             t = np.arange(len(e))
             clip = cosine(e, e_inst)
             tdp = tdp_score(e, e[0], goals[-1], e_inst, e_base, 0.8)
-            params = RewardParams(stage_threshold=threshold)
-            pipe = RewardPipeline(MODES["marvl-no-cts"], params, StageEmbeddings(e_stages, goals, e_base))
-            pipe.reset(e[0])
-            staged = np.array([pipe.step(x)[0] for x in e])
             sims = np.stack([cosine(e, g) for g in goals], axis=1)  # (T, K)
             ends = ep["ends"]
             at_end = [float(sims[max(0, b - 2) : b + 3, k].max()) for k, b in enumerate(ends)]
             before = [float(sims[: (ends[k - 1] if k else 1), k].max()) for k in range(len(ends))]
-            rows.append({
-                "clip": spearman(clip, t), "tdp": spearman(tdp, t), "staged": spearman(staged, t),
-                "at_end": at_end, "before": before, "sims": sims, "ends": ends,
-            })  # fmt: skip
+            row = {
+                "clip": spearman(clip, t), "tdp": spearman(tdp, t),
+                "at_end": at_end, "before": before, "sims": sims, "ends": ends, "emb": e, "stage_emb": stage_emb,
+            }  # fmt: skip
+            row["staged"] = staged_spearman(row, threshold)
+            rows.append(row)
         res[cam] = rows
     return res
+
+
+def staged_spearman(row: dict[str, Any], threshold: float) -> float:
+    """Spearman with time of the multi-stage TDP reward (mode ``marvl-no-cts``) at stage threshold ``threshold``."""
+    e = row["emb"]
+    pipe = RewardPipeline(MODES["marvl-no-cts"], RewardParams(stage_threshold=threshold), row["stage_emb"])
+    pipe.reset(e[0])
+    staged = np.array([pipe.step(x)[0] for x in e])
+    return spearman(staged, np.arange(len(e)))
+
+
+def rescore(results: dict[str, Any], threshold: float) -> None:
+    """Re-score every row's staged reward at ``threshold`` (in place)."""
+    for per_cam in results.values():
+        for rows in per_cam.values():
+            for row in rows:
+                row["staged"] = staged_spearman(row, threshold)
+
+
+def detection_score(results: dict[str, Any], cams: dict[str, list[str]], threshold: float) -> tuple[int, int, int]:
+    """(stage ends detected within +-8 steps, advances more than 8 steps early, stage ends that can advance)."""
+    hit = early = total = 0
+    for t, per_cam in results.items():
+        for cam in cams[t]:
+            for row in per_cam[cam]:
+                for k, step in enumerate(tracker_stages(row["sims"], threshold)):
+                    b = row["ends"][k]
+                    hit += abs(step - b) <= 8
+                    early += step < b - 8
+                total += len(row["ends"]) - 1  # the last stage never advances
+    return hit, early, total
+
+
+def mean_staged_voc(results: dict[str, Any], cams: dict[str, list[str]], threshold: float) -> float:
+    """Mean over the cameras' episodes of the staged reward's Spearman with time at ``threshold``."""
+    vocs = [staged_spearman(row, threshold) for t, per_cam in results.items() for c in cams[t] for row in per_cam[c]]
+    return float(np.mean(vocs)) if vocs else float("nan")
+
+
+def sweep_thresholds(
+    results: dict[str, Any], groups: dict[str, dict[str, list[str]]], criterion: str
+) -> tuple[dict[str, float], dict[str, list[dict[str, float]]]]:
+    """Per camera group, every threshold's detection rates and expert VOC, and the best threshold under
+    ``criterion``: ``detection`` = (detected - early) / ends; ``detection+voc`` adds the mean staged VOC,
+    since a threshold that detects stage ends well can still make the reward fall with time."""
+    best: dict[str, float] = {}
+    table: dict[str, list[dict[str, float]]] = {}
+    for g, gcams in groups.items():
+        best_score = -math.inf
+        table[g] = []
+        for thr in THRESHOLDS:
+            hit, early, total = detection_score(results, gcams, thr)
+            if not total:
+                continue
+            detection = (hit - early) / total
+            voc = mean_staged_voc(results, gcams, thr) if criterion == "detection+voc" else float("nan")
+            score = detection + (voc if criterion == "detection+voc" else 0.0)
+            table[g].append({"threshold": thr, "detected": hit / total, "early": early / total, "voc": voc})
+            if score > best_score:
+                best_score, best[g] = score, thr
+    return best, table
 
 
 def make_encoder(spec: str) -> Any:
@@ -183,6 +245,9 @@ def main(argv: list[str] | None = None) -> None:
                    help="folder for cached rollout frames ('' = none; needed for non-mini backbones)")  # fmt: skip
     p.add_argument("--cache-px", type=int, default=96, help="side of the cached frames (>= the tower's input)")
     p.add_argument("--json", default=None, help="also write the numbers here")
+    p.add_argument("--criterion", choices=("detection", "detection+voc"), default="detection+voc",
+                   help="how the sweep picks the stage threshold: stage ends detected (minus early advances), "
+                   "plus the staged reward's mean Spearman with time for detection+voc")  # fmt: skip
     a = p.parse_args(argv)
     warnings.filterwarnings("ignore", message="Constant")
     enc = make_encoder(a.backbone)
@@ -202,33 +267,18 @@ def main(argv: list[str] | None = None) -> None:
     print(f"rollouts ready in {time.perf_counter() - t0:.0f} s")
     results = {t: evaluate(enc, t, data[t], [*train_cams[t], *held_cams[t]], a.threshold or 0.95) for t in a.tasks}
 
-    # stage threshold sweep: detection = tracker advances within [end - 8, end + 8] of the true end
-    print("\nstage-threshold sweep (tracker, patience 4): per camera group, fraction of stage ends detected "
-          "within +-8 steps / advanced too early (> 8 steps before the end)")  # fmt: skip
     groups = {"train": train_cams, "held-out": held_cams}
-    best: dict[str, float] = {}
-    for g, gcams in groups.items():
-        line = []
-        best_score = -1.0
-        for thr in THRESHOLDS:
-            hit = early = total = 0
-            for t in a.tasks:
-                for cam in gcams[t]:
-                    for row in results[t][cam]:
-                        adv = tracker_stages(row["sims"], thr)
-                        for k, step in enumerate(adv):
-                            b = row["ends"][k]
-                            hit += abs(step - b) <= 8
-                            early += step < b - 8
-                        total += len(row["ends"]) - 1  # the last stage never advances
-            score = (hit - early) / max(1, total)
-            if score > best_score:
-                best_score, best[g] = score, thr
-            line.append(f"{thr}: {hit / max(1, total):.2f}/{early / max(1, total):.2f}")
-        print(f"  {g:9s} " + "  ".join(line))
+    best, sweep = sweep_thresholds(results, groups, a.criterion)
+    print(
+        f"\nstage-threshold sweep (tracker, patience 4; criterion {a.criterion}): per camera group, fraction of "
+        "stage ends detected within +-8 steps / advanced too early (> 8 steps before the end) / staged VOC"
+    )
+    for g, rows_ in sweep.items():
+        cells = [f"{r['threshold']}: {r['detected']:.2f}/{r['early']:.2f}/{r['voc']:+.2f}" for r in rows_]
+        print(f"  {g:9s} " + "  ".join(cells))
     print(f"  best threshold: {best}")
     if a.threshold is None:  # re-score the staged reward at the training cameras' best threshold
-        results = {t: evaluate(enc, t, data[t], [*train_cams[t], *held_cams[t]], best["train"]) for t in a.tasks}
+        rescore(results, best["train"])
         thr_used = best["train"]
     else:
         thr_used = a.threshold
@@ -268,7 +318,7 @@ def main(argv: list[str] | None = None) -> None:
         print("oracle failed (seeds skipped):", failed)
     if a.json:
         summary = {"table": table, "mean": avg.tolist(), "threshold": thr_used, "best_thresholds": best,
-                   "per_camera_clip": per_cam}  # fmt: skip
+                   "criterion": a.criterion, "sweep": sweep, "per_camera_clip": per_cam}  # fmt: skip
         Path(a.json).write_text(json.dumps(summary, indent=1))
 
 

@@ -26,7 +26,7 @@ Example:
     ...     for part in str(e).split("; "):
     ...         print(part)
     reward mode 'my-mode': unknown score kind 'tpd'
-    valid choices (closest first): tdp, cosine, progress, vlmrm (or score=None for no shaping term)
+    valid choices (closest first): tdp, coordinate, cosine, progress, vlmrm (or score=None for no shaping term)
 """
 
 from __future__ import annotations
@@ -42,7 +42,13 @@ from typing import Any
 import numpy as np
 
 from marvl_envs.errors import MarvlInputError, UnknownChoiceError, unknown_choice
-from marvl_envs.reward.projection import StageScore, cosine_stage_score, tdp_stage_score, vlmrm_stage_score
+from marvl_envs.reward.projection import (
+    StageScore,
+    coordinate_stage_score,
+    cosine_stage_score,
+    tdp_stage_score,
+    vlmrm_stage_score,
+)
 
 READS = ("frame", "state")  # what a score kind reads: the encoder's embedding of the frame, or the simulator's state
 
@@ -87,6 +93,13 @@ SCORE_KINDS: Mapping[str, ScoreKind] = MappingProxyType(
             ),
             ScoreKind(
                 "vlmrm", "frame", "VLM-RMs goal-baseline regularisation of the frame/text distance", vlmrm_stage_score
+            ),
+            ScoreKind(
+                "coordinate",
+                "frame",
+                "the projected progress coordinate c_t (Appendix D), stage start to goal image, in [0, 1]",
+                coordinate_stage_score,
+                uses_start=True,
             ),
             ScoreKind(
                 "progress",
@@ -204,6 +217,12 @@ _TABLE: dict[str, RewardMode] = {
             "marvl-no-stages", score="tdp", gated=True, description="ablation: no multi-stage (same as tdp+cts)"
         ),
         RewardMode("marvl-no-cts", score="tdp", multi_stage=True, description="ablation: no gating"),
+        RewardMode(
+            "marvl-coordinate",
+            score="coordinate",
+            multi_stage=True,
+            description="variant: stages scored by the progress coordinate c_t, ungated (the start earns 0)",
+        ),
         RewardMode(
             "marvl-state",
             score="progress",

@@ -181,10 +181,31 @@ def progress_coordinate(e_obs: ArrayLike, e_start: ArrayLike, e_goal: ArrayLike)
     return _scalar_or_array((rel @ u) / n)
 
 
+def coordinate_stage_score(
+    frame: np.ndarray, start: np.ndarray | None, goal: np.ndarray, text: np.ndarray, baseline: np.ndarray, alpha: float
+) -> Score:
+    """Score kind ``coordinate``: the projected progress coordinate c_t (:func:`progress_coordinate`) clipped to
+    [0, 1], i.e. how far the frame has moved from the stage's start toward its goal image. The paper (Appendix D)
+    takes c_t as the monotone proxy of task progress that the TDP reward is a function of; read directly, the stage's
+    start scores 0 by construction, whatever it looks like to the text, so standing at a stage's start (hovering)
+    earns nothing. The text does not enter it.
+
+    Example:
+        >>> start, goal = np.array([1.0, 0.0]), np.array([0.0, 1.0])
+        >>> [round(float(coordinate_stage_score(f, start, goal, goal, start, 0.8)), 3)
+        ...  for f in (start, 0.5 * (start + goal), goal, 2 * goal - start)]
+        [0.0, 0.5, 1.0, 1.0]
+    """
+    assert start is not None, "the coordinate score reads the stage's start (ScoreKind.uses_start)"
+    c = progress_coordinate(frame, start, goal)
+    return _scalar_or_array(np.clip(np.asarray(c), 0.0, 1.0))
+
+
 __all__ = [
     "DEGENERATE_RTOL",
     "Score",
     "StageScore",
+    "coordinate_stage_score",
     "cosine",
     "cosine_stage_score",
     "progress_coordinate",
