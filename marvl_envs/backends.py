@@ -74,6 +74,8 @@ class Backend:
                 f"pybullet_renderer={options.pybullet_renderer!r} is for PyBullet backends (Panda); {self.label} "
                 "renders with its own renderer (see render_quality)"
             )
+        if options.pybullet_renderer is not None and options.pybullet_renderer not in self.pybullet_renderers:
+            raise unknown_choice(f"{self.label} pybullet_renderer", options.pybullet_renderer, self.pybullet_renderers)
 
     def check_render_quality(self, render_quality: str | None) -> None:
         """Refuse a render_quality the user passed to a backend that does not render with MuJoCo (it would be

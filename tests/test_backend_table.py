@@ -71,7 +71,8 @@ def test_options_a_backend_lacks_are_refused_before_its_simulator_is_imported():
         from marvl_envs.backends import SimOptions, backend
         for name, opts in [("metaworld", SimOptions(observation="dict")),
                            ("metaworld", SimOptions(pybullet_renderer="egl")),
-                           ("panda", SimOptions(goal_observation="hidden"))]:
+                           ("panda", SimOptions(goal_observation="hidden")),
+                           ("panda", SimOptions(pybullet_renderer="tiny-noshadows"))]:
             try:
                 backend(name).check_options(opts)
             except ValueError as e:
@@ -81,10 +82,11 @@ def test_options_a_backend_lacks_are_refused_before_its_simulator_is_imported():
     )
     assert out.returncode == 0, out.stderr
     lines = out.stdout.splitlines()
-    assert sum(line.startswith("refused:") for line in lines) == 3, out.stdout
+    assert sum(line.startswith("refused:") for line in lines) == 4, out.stdout
     assert "observation='dict'" in lines[0] and "39-d" in lines[0]
     assert "pybullet_renderer='egl'" in lines[1]
     assert "Panda-Gym's desired goal" in lines[2]
+    assert "'tiny-noshadows'" in lines[3] and "tiny-noshadow" in lines[3].split("'tiny-noshadows'")[1]  # the closest
     assert lines[-1] == "imported: []"
 
 
