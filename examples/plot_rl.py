@@ -33,9 +33,10 @@ from marvl_envs.plotting import subplots
 NO_TASK_REWARD = "-"  # rl_comparison.py's task_reward column of a mode that never reads the task reward
 
 ROOT = Path(__file__).resolve().parent.parent
-MODE_ORDER = ("sparse", "dense", "progress", "marvl-state", "marvl", "clip", "marvl-no-cts")
+MODE_ORDER = ("sparse", "dense", "progress", "marvl-state", "marvl", "marvl-coordinate", "clip", "marvl-no-cts")
 COLOURS = {"sparse": "tab:gray", "dense": "tab:green", "marvl": "tab:blue", "clip": "tab:orange",
-           "marvl-no-cts": "tab:purple", "progress": "tab:olive", "marvl-state": "tab:cyan"}  # fmt: skip
+           "marvl-no-cts": "tab:purple", "progress": "tab:olive", "marvl-state": "tab:cyan",
+           "marvl-coordinate": "tab:red"}  # fmt: skip
 
 
 def read(path: Path, algo: str | None = None) -> dict[tuple[str, str], dict[str, dict[int, dict[int, float]]]]:
