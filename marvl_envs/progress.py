@@ -28,6 +28,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 from marvl_envs.conditions import Clause, Condition, ConditionError
+from marvl_envs.errors import MarvlInputError
 
 _TARGET = re.compile(r"^\s*([A-Za-z_][A-Za-z0-9_]*)\s*->\s*([-+]?[0-9]*\.?[0-9]+(?:[eE][-+]?[0-9]+)?)\s*$")
 
@@ -128,7 +129,7 @@ class TaskProgress:
 
     def __init__(self, stages: Sequence[StageProgress]) -> None:
         if not stages:
-            raise ValueError("TaskProgress needs at least one stage")
+            raise MarvlInputError("TaskProgress needs at least one stage")
         self.stages = tuple(stages)
         self.stage = 0
         self._start: dict[str, float] = {}

@@ -19,13 +19,15 @@ import contextlib
 import os
 import sys
 
+from marvl_envs.errors import MarvlInputError
+
 THREAD_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "LP_NUM_THREADS")
 
 
 def limit_threads(n: int) -> None:
     """Cap OpenMP, MKL, OpenBLAS, llvmpipe (``LP_NUM_THREADS``), XLA and torch at ``n`` threads each."""
     if isinstance(n, bool) or not isinstance(n, int) or n < 1:
-        raise ValueError(f"limit_threads: n must be a whole number >= 1, got {n!r}")
+        raise MarvlInputError(f"limit_threads: n must be a whole number >= 1, got {n!r}")
     for var in THREAD_VARS:
         os.environ[var] = str(n)
     # XLA's CPU client: one intra-op thread and no Eigen pool when n == 1 (its pool spins between ops)

@@ -57,7 +57,7 @@ class MarvlVectorEnv(VectorEnv):
 
     def __init__(self, num_envs: int, max_episode_steps: int | None = None, **env_kwargs: Any) -> None:
         if num_envs < 1:
-            raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+            raise MarvlInputError(f"num_envs must be >= 1, got {num_envs}")
         self.envs = self._make_envs(num_envs, env_kwargs)
         first = self.envs[0]
         if max_episode_steps is not None:
@@ -121,7 +121,7 @@ class MarvlVectorEnv(VectorEnv):
         else:
             seeds = list(seed)
             if len(seeds) != self.num_envs:
-                raise ValueError(f"reset got {len(seeds)} seeds for {self.num_envs} sub-envs")
+                raise MarvlInputError(f"reset got {len(seeds)} seeds for {self.num_envs} sub-envs")
         if seed is not None:
             self._np_random_seed = seed  # type: ignore[assignment]
         infos: dict[str, Any] = {}
@@ -198,7 +198,7 @@ class MarvlVectorEnv(VectorEnv):
         if not isinstance(values, (list, tuple)):
             values = [values for _ in range(self.num_envs)]
         if len(values) != self.num_envs:
-            raise ValueError(
+            raise MarvlInputError(
                 "Values must be a list or tuple with length equal to the number of environments. "
                 f"Got `{len(values)}` values for {self.num_envs} environments."
             )
@@ -251,7 +251,7 @@ class MarvlWorkerVectorEnv(MarvlVectorEnv):
         from marvl_envs.vector_workers import WorkerPool
 
         if num_envs < 1:
-            raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+            raise MarvlInputError(f"num_envs must be >= 1, got {num_envs}")
         self.pool = WorkerPool(num_envs, num_workers)
         try:
             super().__init__(num_envs, max_episode_steps=max_episode_steps, **env_kwargs)

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from marvl_envs.errors import BackboneError, BackboneUnavailable
+from marvl_envs.errors import BackboneError, BackboneUnavailable, MarvlInputError
 
 PRECISIONS = ("fp32", "bf16", "fp16")
 RUNTIMES = ("torch", "openvino")  # what runs an openclip image tower (docs/site/performance.md, "Encoders")
@@ -60,7 +60,7 @@ def as_image_batch(images: np.ndarray) -> np.ndarray:
     if arr.ndim == 3:
         arr = arr[None]
     if arr.ndim != 4 or arr.shape[-1] != 3:
-        raise ValueError(f"expected RGB frames of shape (N, H, W, 3) or (H, W, 3), got {arr.shape}")
+        raise MarvlInputError(f"expected RGB frames of shape (N, H, W, 3) or (H, W, 3), got {arr.shape}")
     if arr.dtype != np.uint8:
         raise TypeError(f"expected uint8 frames (0..255), got dtype {arr.dtype}")
     return arr
@@ -128,7 +128,7 @@ class Encoder(ABC):
     def encode_image(self, image: np.ndarray) -> np.ndarray:
         """Embed one (H, W, 3) frame -> float32 (D,)."""
         if np.ndim(image) != 3:
-            raise ValueError(f"encode_image takes one (H, W, 3) frame, got shape {np.shape(image)}")
+            raise MarvlInputError(f"encode_image takes one (H, W, 3) frame, got shape {np.shape(image)}")
         return self.encode_images(image)[0]
 
     def encode_texts(self, texts: Sequence[str]) -> np.ndarray:

@@ -17,6 +17,8 @@ import threading
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
+from marvl_envs.errors import MarvlInputError
+
 from .base import ENV_RUNTIME, BackboneError, BackboneUnavailable, Encoder, check_precision, check_runtime
 
 DEFAULT_BACKBONE = "openclip:ViT-B-32@laion2b_s34b_b79k"
@@ -78,11 +80,11 @@ def register_backbone_kind(
     """
     kind = kind.strip().lower()
     if not kind or ":" in kind or "@" in kind:
-        raise ValueError(f"bad backbone kind name {kind!r}")
+        raise MarvlInputError(f"bad backbone kind name {kind!r}")
     forms = tuple(forms) if forms else (kind,)
     old = _KINDS.get(kind)
     if old is not None and old.factory is not factory and not replace:
-        raise ValueError(f"backbone kind {kind!r} is already registered; pass replace=True to override")
+        raise MarvlInputError(f"backbone kind {kind!r} is already registered; pass replace=True to override")
     optional = any(f.startswith(kind + "[:") for f in forms)
     _KINDS[kind] = _Kind(factory, forms, optional or any(f.startswith(kind + ":") for f in forms), optional)
 

@@ -29,7 +29,13 @@ from typing import Any
 import numpy as np
 
 from marvl_envs.digest import canonical_json, sha256_json
-from marvl_envs.errors import CalibrationCorrupt, CalibrationError, CalibrationNotFound, CalibrationStale
+from marvl_envs.errors import (
+    CalibrationCorrupt,
+    CalibrationError,
+    CalibrationNotFound,
+    CalibrationStale,
+    MarvlInputError,
+)
 from marvl_envs.fileio import atomic_write
 from marvl_envs.paths import cache_dir
 
@@ -47,7 +53,7 @@ def _sha256(obj: Any) -> str:
 
 
 def _reject_constant(name: str) -> None:
-    raise ValueError(f"non-finite constant {name}")
+    raise MarvlInputError(f"non-finite constant {name}")
 
 
 def _finite_number(t: Any) -> bool:
@@ -68,7 +74,7 @@ class CalibrationKey:
         items = tuple(sorted(dict(self.params).items()))
         for k, v in items:
             if not isinstance(k, str) or not (isinstance(v, str | bool) or _finite_number(v)):
-                raise ValueError(
+                raise MarvlInputError(
                     f"calibration key param {k!r}={v!r}: need a str name and a str/bool/int/finite float value"
                 )
         object.__setattr__(self, "params", items)
@@ -104,16 +110,16 @@ def save_calibration(
     path = Path(path)
     th = [float(t) for t in np.asarray(theta, dtype=np.float64).reshape(-1)]
     if not th or not all(map(_finite_number, th)):
-        raise ValueError(f"theta must be a non-empty list of finite floats, got {th!r}")
+        raise MarvlInputError(f"theta must be a non-empty list of finite floats, got {th!r}")
     if isinstance(n_steps, bool) or int(n_steps) != n_steps or n_steps < 1:
-        raise ValueError(f"n_steps must be a positive integer, got {n_steps!r}")
+        raise MarvlInputError(f"n_steps must be a positive integer, got {n_steps!r}")
     record: dict[str, Any] = {"format": FORMAT, "version": VERSION, "key": key.to_json(), "key_digest": key.digest(),
                               "theta": th, "n_steps": int(n_steps), "extra": dict(extra or {}),
                               "created": datetime.now(timezone.utc).isoformat(timespec="seconds")}  # fmt: skip
     try:
         record["checksum"] = _sha256(record)  # also proves `extra` is JSON-able before we touch the disk
     except (TypeError, ValueError) as e:
-        raise ValueError(f"calibration `extra` must be JSON-able with finite floats: {e}") from e
+        raise MarvlInputError(f"calibration `extra` must be JSON-able with finite floats: {e}") from e
     text = json.dumps(record, indent=2, sort_keys=True, allow_nan=False) + "\n"
 
     atomic_write(path, text.encode("utf-8"))  # temp file + fsync + os.replace: never half a file

@@ -17,6 +17,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike
 
+from marvl_envs.errors import MarvlInputError
+
 
 def cts_threshold(scores: ArrayLike, quantile: float) -> float | np.ndarray:
     """theta = np.quantile(scores, quantile) over axis 0: float for (n,), array (K,) for an (n, K) window.
@@ -27,11 +29,11 @@ def cts_threshold(scores: ArrayLike, quantile: float) -> float | np.ndarray:
     """
     s = np.asarray(scores, dtype=np.float64)
     if not (np.isfinite(quantile) and 0.0 < quantile <= 1.0):
-        raise ValueError(f"CTS quantile must be in (0, 1], got {quantile!r}")
+        raise MarvlInputError(f"CTS quantile must be in (0, 1], got {quantile!r}")
     if s.ndim not in (1, 2) or s.shape[0] == 0 or s.size == 0:
-        raise ValueError(f"CTS calibration window is empty or not (n,) / (n, K): shape {s.shape}")
+        raise MarvlInputError(f"CTS calibration window is empty or not (n,) / (n, K): shape {s.shape}")
     if not np.all(np.isfinite(s)):
-        raise ValueError(f"CTS calibration window has {int(np.sum(~np.isfinite(s)))} non-finite score(s)")
+        raise MarvlInputError(f"CTS calibration window has {int(np.sum(~np.isfinite(s)))} non-finite score(s)")
     theta = np.quantile(s, quantile, axis=0)
     return float(theta) if np.ndim(theta) == 0 else np.asarray(theta, dtype=np.float64)
 
@@ -44,7 +46,7 @@ def cts_gate(score: ArrayLike, theta: ArrayLike, kappa: float) -> float | np.nda
         [0.0, 0.5, 1.0]
     """
     if not (np.isfinite(kappa) and kappa > 0):
-        raise ValueError(f"CTS steepness kappa must be a finite positive number, got {kappa!r}")
+        raise MarvlInputError(f"CTS steepness kappa must be a finite positive number, got {kappa!r}")
     s, t = np.asarray(score, dtype=np.float64), np.asarray(theta, dtype=np.float64)
     # kappa * diff may overflow to +-inf (handled exactly below); exp(-|z|) only ever underflows to 0.
     with np.errstate(over="ignore", under="ignore"):
@@ -70,11 +72,11 @@ class OnlineCalibrator:
 
     def __init__(self, n_steps: int, quantile: float, n_stages: int) -> None:
         if int(n_steps) != n_steps or n_steps < 1:
-            raise ValueError(f"n_steps must be a positive integer, got {n_steps!r}")
+            raise MarvlInputError(f"n_steps must be a positive integer, got {n_steps!r}")
         if int(n_stages) != n_stages or n_stages < 1:
-            raise ValueError(f"n_stages must be a positive integer, got {n_stages!r}")
+            raise MarvlInputError(f"n_stages must be a positive integer, got {n_stages!r}")
         if not (np.isfinite(quantile) and 0.0 < quantile <= 1.0):
-            raise ValueError(f"CTS quantile must be in (0, 1], got {quantile!r}")
+            raise MarvlInputError(f"CTS quantile must be in (0, 1], got {quantile!r}")
         self.n_steps, self.quantile, self.n_stages = int(n_steps), float(quantile), int(n_stages)
         self.n_seen = 0
         self.theta: np.ndarray | None = None
@@ -85,7 +87,7 @@ class OnlineCalibrator:
         """An already-ready calibrator (e.g. theta from a calibration file); n_steps/quantile are metadata."""
         th = np.asarray(theta, dtype=np.float64).reshape(-1)
         if th.size == 0 or not np.all(np.isfinite(th)):
-            raise ValueError(f"theta must be a non-empty vector of finite floats, got {th.tolist()!r}")
+            raise MarvlInputError(f"theta must be a non-empty vector of finite floats, got {th.tolist()!r}")
         cal = cls(n_steps=n_steps, quantile=quantile, n_stages=th.size)
         cal.theta, cal.n_seen, cal._window = th, cal.n_steps, None
         return cal
@@ -100,10 +102,10 @@ class OnlineCalibrator:
             return
         s = np.asarray(scores, dtype=np.float64).reshape(-1)
         if s.shape != (self.n_stages,):
-            raise ValueError(f"expected {self.n_stages} scores (one per stage), got shape {np.shape(scores)}")
+            raise MarvlInputError(f"expected {self.n_stages} scores (one per stage), got shape {np.shape(scores)}")
         if not np.all(np.isfinite(s)):
             # Reject now: one NaN would otherwise surface only at freeze time, n_steps later.
-            raise ValueError(f"non-finite CTS calibration score(s): {s.tolist()!r}")
+            raise MarvlInputError(f"non-finite CTS calibration score(s): {s.tolist()!r}")
         assert self._window is not None
         self._window[self.n_seen] = s
         self.n_seen += 1
@@ -126,16 +128,16 @@ class OnlineCalibrator:
     def load_state_dict(self, d: dict[str, Any]) -> None:
         """Restore ``state_dict()`` output. n_stages must match (callers index theta by stage)."""
         if int(d["n_stages"]) != self.n_stages:
-            raise ValueError(f"calibrator state is for {d['n_stages']} stages, this one has {self.n_stages}")
+            raise MarvlInputError(f"calibrator state is for {d['n_stages']} stages, this one has {self.n_stages}")
         fresh = OnlineCalibrator(int(d["n_steps"]), float(d["quantile"]), self.n_stages)
         if d.get("theta") is not None:
             fresh = OnlineCalibrator.from_theta(d["theta"], fresh.n_steps, fresh.quantile)
             if fresh.n_stages != self.n_stages:
-                raise ValueError(f"calibrator state has {fresh.n_stages} thresholds, expected {self.n_stages}")
+                raise MarvlInputError(f"calibrator state has {fresh.n_stages} thresholds, expected {self.n_stages}")
         else:
             rows = d.get("window") or []
             if len(rows) != int(d["n_seen"]) or len(rows) >= fresh.n_steps:
-                raise ValueError(f"calibrator state window has {len(rows)} rows, n_seen={d['n_seen']}")
+                raise MarvlInputError(f"calibrator state window has {len(rows)} rows, n_seen={d['n_seen']}")
             for row in rows:
                 fresh.add(row)
         self.__dict__.update(fresh.__dict__)

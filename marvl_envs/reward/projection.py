@@ -21,6 +21,8 @@ from collections.abc import Callable
 import numpy as np
 from numpy.typing import ArrayLike
 
+from marvl_envs.errors import MarvlInputError
+
 # A direction shorter than this fraction of its endpoints' norms is treated as "start == goal": with
 # float32 unit embeddings, re-encoding the same image differs by ~1e-7, so such a d is pure rounding noise.
 DEGENERATE_RTOL = 1e-6
@@ -50,9 +52,9 @@ def _scalar_or_array(v: np.ndarray) -> Score:
 
 def _check(alpha: float, x: np.ndarray, d: np.ndarray) -> None:
     if not (np.isfinite(alpha) and 0.0 <= alpha <= 1.0):
-        raise ValueError(f"alpha must be in [0, 1], got {alpha!r}")
+        raise MarvlInputError(f"alpha must be in [0, 1], got {alpha!r}")
     if d.ndim != 1 or x.ndim not in (1, 2) or x.shape[-1] != d.shape[0]:
-        raise ValueError(f"expected x of shape (D,) or (N, D) and d of shape (D,), got {x.shape} and {d.shape}")
+        raise MarvlInputError(f"expected x of shape (D,) or (N, D) and d of shape (D,), got {x.shape} and {d.shape}")
 
 
 def _degenerate(d: np.ndarray, *refs: np.ndarray) -> bool:

@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import math
 
+from marvl_envs.errors import MarvlInputError
+
 
 class StageTracker:
     """Tracks the current stage index; ``update`` once per environment step, ``reset`` per episode.
@@ -25,11 +27,11 @@ class StageTracker:
 
     def __init__(self, n_stages: int, threshold: float, patience: int) -> None:
         if isinstance(n_stages, bool) or int(n_stages) != n_stages or n_stages < 1:
-            raise ValueError(f"n_stages must be a positive integer, got {n_stages!r}")
+            raise MarvlInputError(f"n_stages must be a positive integer, got {n_stages!r}")
         if isinstance(patience, bool) or int(patience) != patience or patience < 1:
-            raise ValueError(f"patience must be an integer >= 1, got {patience!r}")
+            raise MarvlInputError(f"patience must be an integer >= 1, got {patience!r}")
         if not math.isfinite(threshold):
-            raise ValueError(f"stage threshold must be a finite float, got {threshold!r}")
+            raise MarvlInputError(f"stage threshold must be a finite float, got {threshold!r}")
         self.n_stages, self.threshold, self.patience = int(n_stages), float(threshold), int(patience)
         self.reset()
 
@@ -71,9 +73,9 @@ def staged_reward(stage: int, n_stages: int, r_stage: float) -> float:
         (0.5, 0.5, 1.0)
     """
     if isinstance(n_stages, bool) or int(n_stages) != n_stages or n_stages < 1:
-        raise ValueError(f"n_stages must be a positive integer, got {n_stages!r}")
+        raise MarvlInputError(f"n_stages must be a positive integer, got {n_stages!r}")
     if int(stage) != stage or not 0 <= stage < n_stages:
-        raise ValueError(f"stage must be an integer in [0, {n_stages - 1}], got {stage!r}")
+        raise MarvlInputError(f"stage must be an integer in [0, {n_stages - 1}], got {stage!r}")
     return (float(stage) + float(r_stage)) / float(n_stages)
 
 

@@ -14,6 +14,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from marvl_envs.errors import MarvlInputError
 from marvl_envs.specs import CameraSpec
 
 # Held-out camera view directions (unit forward vectors), measured from Meta-World's model after mj_forward;
@@ -48,7 +49,7 @@ def random_pose_near(
     turned up to 40 degrees in azimuth and 20 in elevation, distance x0.7-1.2), away from the held-out ones."""
     poses = [c for c in declared if c.kind == "pose" and c.name not in held_out]
     if not poses:
-        raise ValueError(f"suite {suite!r}: no declared pose camera (other than held-out ones) to sample around")
+        raise MarvlInputError(f"suite {suite!r}: no declared pose camera (other than held-out ones) to sample around")
     banned = [_forward(c) for c in declared if c.kind == "pose" and c.name in held_out]
     base = poses[int(rng.integers(len(poses)))]
     f0 = _forward(base)
@@ -113,7 +114,9 @@ def random_pose(
         return random_pose_near(rng, suite, declared, held_out, exclude_deg)
     if "orbit" in camera_kinds:
         return random_orbit_pose(rng, suite)
-    raise ValueError(f"suite {suite!r}: its backend has no free camera kind to sample (kinds {list(camera_kinds)})")
+    raise MarvlInputError(
+        f"suite {suite!r}: its backend has no free camera kind to sample (kinds {list(camera_kinds)})"
+    )
 
 
 __all__ = [

@@ -214,7 +214,9 @@ class MujocoFrames:
             self._renderer.update_scene(self.data, camera=free_camera(camera))
             model.vis.global_.fovy = saved_fovy
         else:
-            raise ValueError(f"camera {camera.name!r}: kind {camera.kind!r} is not a MuJoCo camera (named or pose)")
+            raise MarvlInputError(
+                f"camera {camera.name!r}: kind {camera.kind!r} is not a MuJoCo camera (named or pose)"
+            )
         _, shadows_off, reflections_off = RENDER_SETTINGS[self.render_quality]
         # scene flags are reset by every update_scene, so set them after it
         self._renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = not shadows_off

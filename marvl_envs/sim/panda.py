@@ -266,7 +266,7 @@ class PandaAdapter(GoalConditionedAdapter):
     def render(self, camera: CameraSpec | None = None) -> np.ndarray:
         camera = camera or self.camera
         if camera.kind != "orbit":
-            raise ValueError(f"camera {camera.name!r}: Panda-Gym cameras are orbits (target/distance/yaw/pitch)")
+            raise MarvlInputError(f"camera {camera.name!r}: Panda-Gym cameras are orbits (target/distance/yaw/pitch)")
         height, width = self.image_size
         if self.renderer == "tiny-noshadow":
             frame = tiny_frame(self.env.sim.physics_client, camera, width, height, shadow=False)
