@@ -185,7 +185,7 @@ class PandaAdapter(GoalConditionedAdapter):
 
     def _open(self) -> None:
         renderer = self.options.pybullet_renderer or self.suite.pybullet_renderer  # unset: the suite's
-        # Backend.check_options only asks whether the option applies; its value is checked here
+        # Backend.check_options checks a value the caller passed; the suite's registry default is checked here
         if renderer not in PYBULLET_RENDERERS:
             raise unknown_choice("pybullet_renderer", renderer, PYBULLET_RENDERERS)
         with _captured_fds():  # pybullet prints its build time on import
