@@ -268,8 +268,12 @@ def calibrate(args: argparse.Namespace, run: Run) -> None:
 
 def one_thread_env() -> dict[str, str]:
     """The environment for a child process: the pools ``limit_threads`` caps, at one thread (the child's
-    imports read these variables; train.py also calls limit_threads itself)."""
-    return {**os.environ, **dict.fromkeys(THREAD_VARS, "1")}
+    imports read these variables; train.py also calls limit_threads itself), and this checkout first on
+    PYTHONPATH: ``python examples/train.py`` puts examples/ on sys.path, not the repository, so without it a child
+    would import whichever checkout the environment's editable install points at, not the one the grid runs from
+    (a ``git worktree`` at a fixed commit)."""
+    path = os.pathsep.join(p for p in (str(ROOT), os.environ.get("PYTHONPATH", "")) if p)
+    return {**os.environ, **dict.fromkeys(THREAD_VARS, "1"), "PYTHONPATH": path}
 
 
 def merge_results(args: argparse.Namespace, runs: list[Run]) -> int:

@@ -406,3 +406,25 @@ def test_plot_keeps_conventions_apart_and_names_a_modes_backbones(tmp_path):
         writer.writeheader()
         writer.writerows(rows)
     assert "dense" in plot.read(path)[("reach", "default")]  # dense reads no task reward: fits either convention
+
+
+def test_children_import_the_checkout_the_driver_runs_from(tmp_path, monkeypatch):
+    """A grid run from a git worktree must train with that worktree's package, not the one the editable install
+    points at: the child gets the driver's checkout first on PYTHONPATH, ahead of what the caller had there."""
+    import subprocess
+
+    rl = load_example("rl_comparison")
+    monkeypatch.setenv("PYTHONPATH", str(tmp_path))
+    env = rl.one_thread_env()
+    assert env["PYTHONPATH"].split(":") == [str(rl.ROOT), str(tmp_path)]
+    assert all(env[v] == "1" for v in rl.THREAD_VARS)
+    # another checkout of the package (a stand-in, as a worktree at another commit is): its child imports it
+    other = tmp_path / "worktree"
+    (other / "marvl_envs").mkdir(parents=True)
+    (other / "marvl_envs" / "__init__.py").write_text("")
+    (other / "examples").mkdir()
+    (other / "examples" / "where.py").write_text("import marvl_envs; print(marvl_envs.__file__)\n")
+    monkeypatch.setattr(rl, "ROOT", other)
+    out = subprocess.run([sys.executable, "examples/where.py"], cwd=other, env=rl.one_thread_env(),
+                         capture_output=True, text=True, check=True)  # fmt: skip
+    assert Path(out.stdout.strip()).resolve() == (other / "marvl_envs" / "__init__.py").resolve()
