@@ -200,6 +200,7 @@ def sweep_thresholds(
     """Per camera group, every threshold's detection rates and expert VOC, and the best threshold under
     ``criterion``: ``detection`` = (detected - early) / ends; ``detection+voc`` adds the mean staged VOC,
     since a threshold that detects stage ends well can still make the reward fall with time."""
+    with_voc = criterion == "detection+voc"
     best: dict[str, float] = {}
     table: dict[str, list[dict[str, float]]] = {}
     for g, gcams in groups.items():
@@ -207,12 +208,10 @@ def sweep_thresholds(
         table[g] = []
         for thr in THRESHOLDS:
             hit, early, total = detection_score(results, gcams, thr)
-            if not total:
-                continue
-            detection = (hit - early) / total
-            voc = mean_staged_voc(results, gcams, thr) if criterion == "detection+voc" else float("nan")
-            score = detection + (voc if criterion == "detection+voc" else 0.0)
-            table[g].append({"threshold": thr, "detected": hit / total, "early": early / total, "voc": voc})
+            n = max(1, total)  # single-stage tasks only: nothing to detect, every threshold scores 0 there
+            voc = mean_staged_voc(results, gcams, thr) if with_voc else float("nan")
+            score = (hit - early) / n + (voc if with_voc else 0.0)
+            table[g].append({"threshold": thr, "detected": hit / n, "early": early / n, "voc": voc})
             if score > best_score:
                 best_score, best[g] = score, thr
     return best, table
