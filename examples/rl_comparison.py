@@ -101,6 +101,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         help="the sparse task reward's convention (train.py --task-reward): 1/0 or the paper's code's -1/0",
     )  # fmt: skip
     p.add_argument("--shaping", choices=("absolute", "potential"), default="absolute", help="train.py --shaping")
+    p.add_argument(
+        "--param", action="append", default=[], metavar="KEY=NUMBER",
+        help="train.py --param for every run (repeatable), e.g. gate_floor=0.5; such runs have their own folders, so "
+        "give them their own --results",
+    )  # fmt: skip
     p.add_argument("--goal-observation", default="hidden", choices=("hidden", "visible"))
     p.add_argument(
         "--render-quality", default="decimated", choices=RENDER_QUALITIES,
@@ -213,6 +218,7 @@ def run_dir(args: argparse.Namespace, run: Run) -> Path:
     convention = task_reward_column(args, run)  # a dense run is one folder for both conventions
     tag += "" if convention in ("success", NO_TASK_REWARD) else f"-{convention}"  # earlier folders keep their names
     tag += "" if args.shaping == "absolute" else f"-{args.shaping}"
+    tag += "".join(f"-{pair.replace('=', '')}" for pair in args.param)  # as train.py names its runs
     return args.out / f"{run.env_id}-{args.lib}-{args.algo}-{run.mode}-{args.backbone}-s{run.seed}{tag}"
 
 
@@ -225,6 +231,8 @@ def train_command(args: argparse.Namespace, run: Run) -> list[str]:
     if args.eval_episodes is not None:
         cmd += ["--eval-episodes", str(args.eval_episodes)]
     cmd += ["--task-reward", args.task_reward, "--shaping", args.shaping]
+    for pair in args.param:
+        cmd += ["--param", pair]
     if is_metaworld(run.task):
         cmd += ["--goal-observation", args.goal_observation]
     quality = render_quality(args, run)

@@ -80,6 +80,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         "--shaping", choices=("absolute", "potential"), default="absolute",
         help="rho * r_vlm (the paper's) or potential-based rho * (gamma * r_vlm' - r_vlm) with the learner's gamma",
     )  # fmt: skip
+    parser.add_argument(
+        "--param", action="append", default=[], metavar="KEY=NUMBER", type=reward_param,
+        help="a reward parameter over the registry's (repeatable), e.g. --param gate_floor=0.5; the default run name "
+        "then ends with each KEY<NUMBER>",
+    )  # fmt: skip
     parser.add_argument("--goal-observation", choices=("hidden", "visible"), help="Meta-World (default: hidden)")
     parser.add_argument(
         "--image-size", type=int,
@@ -130,6 +135,8 @@ def check_relay_args(parser: argparse.ArgumentParser, args: argparse.Namespace) 
         parser.error(f"--algo relay stores the env's r_vlm: --reward {args.reward} has none (e.g. clip, marvl)")
     if args.shaping != "absolute":
         parser.error(f"--algo {args.algo} adds rho * its VLM reward itself (FuRL's code): --shaping must be absolute")
+    if any(key == "rho" for key, _ in args.param):
+        parser.error(f"--algo {args.algo} runs the env with rho 0 and adds FuRL's rho 0.05 itself: no --param rho")
     if args.n_envs != 1:
         parser.error(f"--algo {args.algo} runs one env (FuRL's loop): --n-envs must be 1")
 
@@ -158,8 +165,21 @@ def layout_options(args: argparse.Namespace) -> dict[str, Any]:
     return options
 
 
+def reward_param(pair: str) -> tuple[str, int | float]:
+    """``--param KEY=NUMBER``: every reward parameter is a number (the key is checked against them by the env)."""
+    key, sep, raw = pair.partition("=")
+    for cast in (int, float):
+        try:
+            if sep and key:
+                return key, cast(raw)
+        except ValueError:
+            pass
+    raise argparse.ArgumentTypeError(f"{pair!r}: expected KEY=NUMBER, e.g. gate_floor=0.5")
+
+
 def run_name(args: argparse.Namespace) -> str:
-    return args.name or f"{args.env}-{args.lib}-{args.algo}-{args.reward}-{args.backbone}-s{args.seed}"
+    params = "".join(f"-{key}{value}" for key, value in args.param)
+    return args.name or f"{args.env}-{args.lib}-{args.algo}-{args.reward}-{args.backbone}-s{args.seed}{params}"
 
 
 def example_module(name: str) -> Any:
@@ -202,6 +222,7 @@ def env_options(args: argparse.Namespace) -> dict[str, Any]:
         options["image_size"] = (args.image_size, args.image_size)
     from marvl_envs.reward.modes import get_mode
 
+    options.update(dict(args.param))  # gym.make checks the keys and the values (RewardParams)
     if args.algo in RELAY_ALGOS:
         options["rho"] = 0.0  # the env's reward is r_task; the learner adds rho * its own VLM reward
         if args.algo == "furl":

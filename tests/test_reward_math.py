@@ -331,3 +331,74 @@ def test_coordinate_mode_pays_nothing_at_a_stage_start_where_tdp_pays_most(rng):
     assert rewards["marvl-coordinate"] == pytest.approx((0.0, 0.5, 1.0))
     hover, _, done = rewards["marvl-no-cts"]
     assert hover > 0.5 * done > 0  # the TDP score of the start frame: most of the stage's reward
+
+
+def _hover_setup(rng):
+    texts, goals, base = rng.normal(size=(2, D)), rng.normal(size=(2, D)), rng.normal(size=D)
+    goals[1] = goals[0] + 0.4 * rng.normal(size=D)  # as with real encoders: stage 1's goal near its start
+    texts[1] = goals[1] + 0.2 * rng.normal(size=D)
+    from marvl_envs.reward.pipeline import StageEmbeddings
+
+    return StageEmbeddings(texts, goals, base)
+
+
+@pytest.mark.parametrize("floor", [0.0, 0.5])
+def test_gate_floor_closes_the_gate_at_a_stage_start_and_opens_it_toward_the_goal(rng, floor):
+    """With gate_floor f, stage k's threshold is at least its score f of the way from its start's score to its goal
+    image's: a frame at stage 1's start (stage 0's goal: hovering) clears a low random-frame theta, so the paper's
+    gate (f = 0) pays it the stage, and the floor pays it nothing; the goal frame is paid either way."""
+    from marvl_envs.reward.gating import OnlineCalibrator
+    from marvl_envs.reward.modes import MODES, RewardParams
+    from marvl_envs.reward.pipeline import RewardPipeline
+    from marvl_envs.reward.projection import tdp_score
+
+    emb = _hover_setup(rng)
+    params = RewardParams(stage_threshold=0.999, patience=2, gate_floor=floor)
+    theta = np.array([-1.0, -1.0])  # a noise floor every frame clears
+    pipe = RewardPipeline(MODES["marvl"], params, emb, OnlineCalibrator.from_theta(theta))
+    pipe.reset(rng.normal(size=D))
+    for _ in range(2):
+        pipe.step(emb.goals[0])
+    assert pipe.tracker.stage == 1
+    at_start, at_goal = (tdp_score(x, emb.goals[0], emb.goals[1], emb.texts[1], emb.baseline, 0.8) for x in emb.goals)
+    assert at_goal > at_start  # the fixture's stage-1 goal is more like its text than its start is
+    hover = pipe.step(emb.goals[0])[1]
+    done = pipe.step(emb.goals[1])[1]
+    if floor == 0:
+        assert hover["r_stage"] > 0.99 and done["r_stage"] > 0.99 and hover["theta"] == -1.0
+    else:
+        assert hover["theta"] == pytest.approx(at_start + 0.5 * (at_goal - at_start))
+        half_gap = 0.5 * (at_goal - at_start)  # both frames sit this far from the floor, on either side
+        assert done["r_stage"] == pytest.approx(1 / (1 + np.exp(-100 * half_gap)))
+        assert hover["r_stage"] == pytest.approx(1 - done["r_stage"])
+        assert pipe.value(emb.goals[0]) == pytest.approx(0.5 + 0.5 * hover["r_stage"])  # the potential agrees
+    assert pipe.theta.tolist() == theta.tolist()  # the calibrated theta itself is untouched
+
+
+def test_gate_floor_of_the_state_control_is_the_progress_fraction():
+    """The perfect-perception control's stage progress is 0 at the start and 1 at the goal, so its floor is f:
+    with theta 0 a stage at progress 0.3 earns most of its stage without a floor and almost nothing with f = 0.5."""
+    from marvl_envs.conditions import Condition
+    from marvl_envs.progress import StageProgress, TaskProgress
+    from marvl_envs.reward.gating import OnlineCalibrator
+    from marvl_envs.reward.modes import MODES, RewardParams
+    from marvl_envs.reward.state import StateReward
+
+    paid = {}
+    for floor in (0.0, 0.5):
+        tp = TaskProgress([StageProgress.of(Condition.parse("d < 0.1"), {"d"})])
+        reward = StateReward(
+            MODES["marvl-state"], RewardParams(gate_floor=floor), tp, calibrator=OnlineCalibrator.from_theta([0.0])
+        )
+        reward.reset({"d": 0.5})
+        paid[floor] = [reward.step({"d": d})[1]["r_stage"] for d in (0.38, 0.14)]  # progress 0.3, then 0.9
+    assert paid[0.0][0] > 0.99 and paid[0.5][0] < 0.01
+    assert min(paid[0.0][1], paid[0.5][1]) > 0.99
+
+
+@pytest.mark.parametrize("bad", [-0.1, 1.5, float("nan")])
+def test_gate_floor_outside_zero_one_is_refused_naming_the_parameter(bad):
+    from marvl_envs.reward.modes import RewardParams
+
+    with pytest.raises(ValueError, match="gate_floor"):
+        RewardParams(gate_floor=bad)

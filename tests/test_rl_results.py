@@ -428,3 +428,26 @@ def test_children_import_the_checkout_the_driver_runs_from(tmp_path, monkeypatch
     out = subprocess.run([sys.executable, "examples/where.py"], cwd=other, env=rl.one_thread_env(),
                          capture_output=True, text=True, check=True)  # fmt: skip
     assert Path(out.stdout.strip()).resolve() == (other / "marvl_envs" / "__init__.py").resolve()
+
+
+def test_reward_params_reach_the_env_and_name_the_run_apart(tmp_path):
+    """--param gate_floor=0.5 is a gym.make option of every run of the grid, and its runs have their own folders (a
+    checkpoint trained with the paper's gate is never resumed with a floor); train.py refuses a pair that is not
+    KEY=NUMBER and an unknown key reaches gym.make's own check."""
+    drv, train = load_example("rl_comparison"), load_example("train")
+    plain = drv.parse_args(["--out", str(tmp_path)])
+    floor = drv.parse_args(["--out", str(tmp_path), "--param", "gate_floor=0.5"])
+    run = drv.Run("reach", None, "marvl-state", 0)
+    assert drv.run_dir(floor, run) != drv.run_dir(plain, run)
+    cmd = drv.train_command(floor, run)
+    assert cmd[cmd.index("--param") + 1] == "gate_floor=0.5"
+    args = train.parse_args(cmd[2:])
+    assert args.name == drv.run_dir(floor, run).name
+    args.fixed_layout = True
+    assert train.env_options(args)["gate_floor"] == 0.5
+    named = train.parse_args(["--env", "MARVL-reach-v0", "--param", "gate_floor=0.5", "--param", "patience=2"])
+    assert train.run_name(named).endswith("-s0-gate_floor0.5-patience2")
+    with pytest.raises(SystemExit):
+        train.parse_args(["--env", "MARVL-reach-v0", "--param", "gate_floor"])
+    with pytest.raises(SystemExit):
+        train.parse_args(["--env", "MARVL-reach-v0", "--algo", "relay", "--param", "rho=0.1"])

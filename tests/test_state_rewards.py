@@ -94,6 +94,29 @@ def test_marvl_state_advances_when_the_condition_holds_and_gates_after_calibrati
         env.close()
 
 
+def test_gate_floor_option_stops_paying_the_stage_start_on_the_real_env():
+    """gym.make(gate_floor=0.5): the expert's first step of the drawer-pull stage (progress ~0 there) earns the stage
+    under the paper's gate (theta from random steps is ~0 progress) and nothing with the floor; info["theta"] is the
+    threshold the gate applied."""
+    first_pull = {}
+    for floor in (0.0, 0.5):
+        env = gym.make(DRAWER, reward="marvl-state", calibration_steps=40, gate_floor=floor)
+        try:
+            env.reset(seed=0)
+            env.action_space.seed(0)
+            for _ in range(40):
+                env.step(env.action_space.sample())
+            env.reset(seed=0)
+            oracle = env.unwrapped.sim.make_oracle()
+            infos = [env.step(oracle())[4] for _ in range(120)]
+            first_pull[floor] = next(i for i in infos if i["stage"] == 1)
+        finally:
+            env.close()
+    assert first_pull[0.5]["theta"] == 0.5 and first_pull[0.0]["theta"] < 0.5
+    assert first_pull[0.5]["score"] < 0.5 and first_pull[0.5]["r_stage"] < 0.01
+    assert first_pull[0.0]["r_stage"] > first_pull[0.5]["r_stage"] + 0.4
+
+
 def test_metaworld_reset_reports_the_real_distance_to_target():
     """Progress starts from obj_to_target at reset; it used to be reported as 0 there (and progress saturated)."""
     env = gym.make(DRAWER, reward="sparse")

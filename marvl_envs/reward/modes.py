@@ -285,6 +285,9 @@ class RewardParams:
     stage_threshold: float = 0.997
     patience: int = 4
     calibration_steps: int = 10_000
+    # not the paper's: 0 leaves the CTS threshold at the random-frame quantile; f > 0 raises stage k's threshold to
+    # at least its score f of the way from the stage's start to its goal image (reward/pipeline.py, gate floors)
+    gate_floor: float = 0.0
 
     def __post_init__(self) -> None:
         checks = {
@@ -295,6 +298,7 @@ class RewardParams:
             "stage_threshold": -1.0 <= self.stage_threshold <= 1.0,
             "patience": isinstance(self.patience, int) and self.patience >= 1,
             "calibration_steps": isinstance(self.calibration_steps, int) and self.calibration_steps >= 1,
+            "gate_floor": 0.0 <= self.gate_floor <= 1.0,
         }
         expected = {
             "rho": "a finite number >= 0",
@@ -304,6 +308,7 @@ class RewardParams:
             "stage_threshold": "a cosine in [-1, 1]",
             "patience": "an integer >= 1",
             "calibration_steps": "an integer >= 1",
+            "gate_floor": "a fraction in [0, 1] (0: the paper's threshold alone)",
         }
         for name, ok in checks.items():
             if not ok:

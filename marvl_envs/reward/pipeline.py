@@ -15,6 +15,14 @@ Choices the paper leaves open, and what we do:
   ``info["theta"]`` is None. Pre-calibrate with ``marvl calibrate`` to skip the window.
 - The calibration collects, every step, the ungated score against every stage, so each stage gets
   its own theta from the same frames.
+
+Gate floors (``gate_floor = f > 0``, not the paper's; default 0, off): CTS's theta is the noise floor of
+random-policy frames, and a frame at a stage's start (the previous stage's goal: the arm hovering next to the
+object) is not noise, so it clears theta and the gate pays the stage in full before any of it is done. With a
+floor, stage k's threshold is ``max(theta_k, s_k(start_k) + f * (s_k(goal_k) - s_k(start_k)))``, where ``s_k`` is
+the stage's own ungated score: the gate opens only once the frame scores f of the way from what the stage's start
+scores to what its goal image scores. It reads nothing the reward does not already have (the stage's start and
+goal embeddings); stage 0's floor is set at each reset from the episode's first frame.
 """
 
 from __future__ import annotations
@@ -79,14 +87,37 @@ class RewardPipeline:
         # shared across resets (and across the envs of a vector env when passed in)
         self.calibrator = calibrator or OnlineCalibrator(params.calibration_steps, params.quantile, n)
         self._episode_start: np.ndarray | None = None
+        self._floors: np.ndarray | None = None  # (K,) gate floors of this episode (gate_floor > 0 only)
 
     @property
     def theta(self) -> np.ndarray | None:
+        """The calibrated CTS thresholds (K,), before any gate floor; None while calibrating."""
         return self.calibrator.theta if self.calibrator.ready else None
+
+    def thresholds(self) -> np.ndarray | None:
+        """The thresholds (K,) the gate applies in this episode: theta raised to the gate floors; None while
+        calibrating."""
+        theta = self.theta
+        if theta is None or self._floors is None:
+            return theta
+        return np.maximum(theta, self._floors)
 
     def reset(self, first_frame: np.ndarray) -> None:
         self.tracker.reset()
         self._episode_start = np.asarray(first_frame, dtype=np.float64)
+        if self.mode.gated and self.params.gate_floor > 0:
+            self._floors = self.gate_floors()
+
+    def gate_floors(self) -> np.ndarray:
+        """Per stage, its score f = gate_floor of the way from its start's score to its goal image's (module doc)."""
+        f, emb = self.params.gate_floor, self.emb
+        floors = np.empty(emb.n_stages)
+        for k in range(emb.n_stages):
+            start, goal, text = self.start_of(k), emb.goals[k], emb.texts[k]
+            at_start, at_goal = (float(self._score_of(x, start, goal, text, emb.baseline, self.params.alpha))
+                                 for x in (start, goal))  # fmt: skip
+            floors[k] = at_start + f * (at_goal - at_start)
+        return floors
 
     def start_of(self, stage: int) -> np.ndarray:
         assert self._episode_start is not None, "call reset() before step()"
@@ -108,7 +139,7 @@ class RewardPipeline:
         stage, n = self.tracker.stage, self.emb.n_stages
         score = self._score(frame, stage)
         if self.mode.gated:
-            theta = self.theta
+            theta = self.thresholds()
             if theta is None:
                 return 0.0  # the calibration window pays nothing
             score = float(cts_gate(score, float(theta[stage]), self.params.kappa))
@@ -124,7 +155,7 @@ class RewardPipeline:
         theta = None
         if self.mode.gated:
             # theta as it was before this step: the step that completes the window is still a window step
-            theta = self.theta
+            theta = self.thresholds()
             calibrating = theta is None
             if calibrating and scores is not None:
                 self.calibrator.add(scores)

@@ -95,7 +95,7 @@ class StateReward:
             self.calibrator, self.threshold_source = self._thresholds[layout]
         self.layout = layout
         self.progress.reset(signals)
-        theta = self.calibrator.theta if self.mode.gated and self.calibrator.ready else None
+        theta = self.thresholds()
         return {"stage": 0, "n_stages": self.progress.n_stages, "layout": layout,
                 "theta": None if theta is None else float(theta[0]), "theta_source": self.threshold_source}  # fmt: skip
 
@@ -109,6 +109,15 @@ class StateReward:
         calibrator = OnlineCalibrator.from_theta(theta, self.params.calibration_steps, self.params.quantile)
         return calibrator, f"file:{path}"
 
+    def thresholds(self) -> np.ndarray | None:
+        """The thresholds (K,) the gate applies: theta, raised to ``gate_floor`` (a stage's progress is 0 at its
+        start and 1 at its goal, so the floor of reward/pipeline.py's gate floors is the fraction itself); None
+        while calibrating or for an ungated mode."""
+        if not (self.mode.gated and self.calibrator.ready):
+            return None
+        theta = np.asarray(self.calibrator.theta, dtype=np.float64)
+        return np.maximum(theta, self.params.gate_floor) if self.params.gate_floor > 0 else theta
+
     def value(self, signals: Mapping[str, float]) -> float:
         """The reward these signals would earn now, with no side effect (the potential of potential-based shaping)."""
         if not self.mode.gated:
@@ -119,14 +128,15 @@ class StateReward:
         return staged_reward(k, self.progress.n_stages, self._gate(self.progress.per_stage(signals)[k], k))
 
     def _gate(self, score: float, stage: int) -> float:
-        assert self.calibrator.theta is not None
-        return float(cts_gate(score, float(self.calibrator.theta[stage]), self.params.kappa))
+        theta = self.thresholds()
+        assert theta is not None
+        return float(cts_gate(score, float(theta[stage]), self.params.kappa))
 
     def step(self, signals: Mapping[str, float]) -> tuple[float, dict[str, Any]]:
         """Reward for the state after a step; returns (r_vlm, diagnostics) with the VLM pipeline's keys."""
         stage = self.progress.stage
         scores = self.progress.per_stage(signals)
-        theta = self.calibrator.theta if self.mode.gated and self.calibrator.ready else None
+        theta = self.thresholds()
         calibrating = self.mode.gated and theta is None
         if calibrating:
             self.calibrator.add(scores)

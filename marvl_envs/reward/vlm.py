@@ -230,7 +230,7 @@ class VlmReward:
         return {
             "stage": 0,
             "n_stages": self.n_stages,
-            "theta": None if self.pipeline.theta is None else float(self.pipeline.theta[0]),
+            "theta": None if (theta := self.pipeline.thresholds()) is None else float(theta[0]),
             "goal_source": self.goal_mode,
             "episode_goals_reached": self.episode_goals_reached,
             "layout": self.layout,

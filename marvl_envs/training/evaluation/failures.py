@@ -305,7 +305,8 @@ def stage_values(reward: CameraReward, mode: str, curve: Curve, stage: int, scal
     score = curve.stage_scores[:, stage]
     if not MODES[mode].gated:
         return M.range_normalise(score, *scale)
-    theta = reward.theta(mode)
+    # the thresholds this episode's gate applied (a gate floor depends on the episode's first frame)
+    theta = curve.thresholds if curve.thresholds is not None else reward.theta(mode)
     if theta is None:
         return np.full(len(score), math.nan)
     return np.asarray(cts_gate(score, float(theta[stage]), reward.params.kappa), dtype=np.float64)

@@ -233,6 +233,9 @@ class Curve:
     advanced: np.ndarray  # bool: the stage tracker moved on at this step
     goal_similarity: np.ndarray | None = None  # cos(frame, goal image of the tracker's stage)
     stage_scores: np.ndarray | None = None  # (N, K) ungated score against every stage (``all_scores=True``)
+    # (K,) the thresholds the gate applied in this episode (theta raised to any gate floor); None: ungated or
+    # calibrating
+    thresholds: np.ndarray | None = None
 
 
 class CameraReward:
@@ -304,7 +307,7 @@ class CameraReward:
         out = _CurveRows(all_scores)
         for row in seq[1:]:
             out.add(pipeline.scores(row) if all_scores else None, *pipeline.step(row))
-        return out.curve(pipeline.emb.n_stages)
+        return out.curve(pipeline.emb.n_stages, pipeline.thresholds() if pipeline.mode.gated else None)
 
     def _state_curve(self, mode: str, seq: np.ndarray, all_scores: bool) -> Curve:
         # always a fresh StateReward on the shared calibrator: its stage tracker is per episode anyway
@@ -314,7 +317,7 @@ class CameraReward:
         out = _CurveRows(all_scores)
         for signals in rows[1:]:
             out.add(reward.progress.per_stage(signals) if all_scores else None, *reward.step(signals))
-        return out.curve(reward.progress.n_stages)
+        return out.curve(reward.progress.n_stages, reward.thresholds())
 
 
 class _CurveRows:
@@ -337,7 +340,7 @@ class _CurveRows:
             self.rows[key].append(diag[key])
         self.rows["goal_similarity"].append(diag.get("goal_similarity", math.nan))  # a state mode has no goal image
 
-    def curve(self, n_stages: int) -> Curve:
+    def curve(self, n_stages: int, thresholds: np.ndarray | None = None) -> Curve:
         scores = np.asarray(self.stage_scores, dtype=np.float64).reshape(-1, n_stages)
         r = self.rows
         return Curve(
@@ -348,6 +351,7 @@ class _CurveRows:
             advanced=np.asarray(r["advanced"], dtype=bool),
             goal_similarity=np.asarray(r["goal_similarity"], dtype=np.float64),
             stage_scores=scores if self.all_scores else None,
+            thresholds=None if thresholds is None else np.asarray(thresholds, dtype=np.float64),
         )
 
 
