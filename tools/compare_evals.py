@@ -8,6 +8,7 @@ Each report is ``LABEL=PATH`` (the ``report.json`` an ``eval-reward --out`` fold
 - mean Spearman(r_vlm, time) (VOC) per suite and camera group, per mode, report by report.
 
 Reports must share tasks, seeds and cameras (else a comparison says nothing): a mismatch is refused, naming it.
+Reports run with other ``--modes`` are compared on the modes they all scored.
 
     python tools/compare_evals.py v2=eval-v2/report.json v3=eval-v3/report.json --png before-after.png
 """
@@ -47,6 +48,13 @@ def graded(reports: dict[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:
     return {label: rep for label, rep in reports.items() if rep.get("failure_summary")}
 
 
+def shared_modes(reports: dict[str, dict[str, Any]]) -> list[str]:
+    """The reward modes every report scored (in the first report's order), then the dense reference: reports run
+    with other ``--modes`` are compared on what they have in common."""
+    first, *others = reports.values()
+    return [m for m in first["modes"] if all(m in rep["modes"] for rep in others)] + ["dense"]
+
+
 def fmt(value: Any) -> str:
     return "–" if value is None or not math.isfinite(float(value)) else f"{float(value):+.3f}"
 
@@ -57,7 +65,7 @@ def target_counts(reports: dict[str, dict[str, Any]]) -> str:
     if not with_failures:
         return ""
     labels = list(with_failures)
-    modes = next(iter(with_failures.values()))["modes"] + ["dense"]
+    modes = shared_modes(with_failures)
     lines = ["| metric | target | mode | " + " | ".join(labels) + " |", "|---|---|---|" + "---|" * len(labels)]
     for metric, (op, threshold, asks) in FAILURE_TARGETS.items():
         for mode in modes:
@@ -100,7 +108,7 @@ def voc_table(reports: dict[str, dict[str, Any]]) -> str:
 
     reg = catalog.registry()
     first = next(iter(reports.values()))
-    modes = [*first["modes"], "dense"]
+    modes = shared_modes(reports)
     suites: dict[str, list[str]] = {}
     for task in first["summary"]["tasks"]:
         suites.setdefault(reg.tasks[task].suite, []).append(task)
