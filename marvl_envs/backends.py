@@ -308,7 +308,8 @@ def register_backend(entry: Backend) -> None:
 def backend(name: str) -> Backend:
     """The table entry for ``name``; a clear error naming the known backends otherwise."""
     if name not in BACKENDS:
-        raise unknown_choice("backend", name, BACKENDS)
+        hint = "add one with marvl_envs.register_backend, or pass it to one env as EnvParts(backend=...)"
+        raise unknown_choice("backend", name, BACKENDS, hint)
     return BACKENDS[name]
 
 

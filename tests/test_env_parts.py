@@ -204,7 +204,7 @@ def bad_parts(case: str) -> tuple[dict, str]:
                               "precision='bf16' contradicts parts.encoder, which has precision='fp32'"),
         "backend-name": (dict(parts=EnvParts(registry=reg, backend=BACKENDS["metaworld"])),
                          "parts.backend is the 'metaworld' backend, but suite 'fake' runs on 'fake'"),
-        "backend-missing": (dict(parts=EnvParts(registry=reg)), "unknown backend 'fake'"),
+        "backend-missing": (dict(parts=EnvParts(registry=reg)), "or pass it to one env as EnvParts(backend=...)"),
         "parts-type": (dict(parts={"sim": dot}), "parts: expected a marvl_envs.compose.EnvParts, got dict"),
     }[case]  # fmt: skip
 
