@@ -127,10 +127,16 @@ class TaskProgress:
         (0.5, 1)
     """
 
-    def __init__(self, stages: Sequence[StageProgress]) -> None:
+    def __init__(self, stages: Sequence[StageProgress], lookahead: int = 0) -> None:
+        """``lookahead``: as the frame pipeline's stage tracker (reward/stages.py); 0, the paper's: only the current
+        stage's condition advances it; n > 0: a condition of one of the next n stages that holds finishes every
+        stage up to its own."""
         if not stages:
             raise MarvlInputError("TaskProgress needs at least one stage")
+        if isinstance(lookahead, bool) or int(lookahead) != lookahead or lookahead < 0:
+            raise MarvlInputError(f"stage lookahead must be an integer >= 0, got {lookahead!r}")
         self.stages = tuple(stages)
+        self.lookahead = int(lookahead)
         self.stage = 0
         self._start: dict[str, float] = {}
         self._episode_start: dict[str, float] = {}
@@ -155,9 +161,15 @@ class TaskProgress:
         return out
 
     def update(self, signals: Mapping[str, float]) -> float:
-        """Advance past every stage whose condition holds now (in order); return the overall progress."""
-        while self.stage < self.n_stages - 1 and self.stages[self.stage].condition.holds(signals):
-            self.stage += 1
+        """Advance past every stage whose condition holds now (in order; with a lookahead, past the furthest watched
+        stage whose condition holds); return the overall progress."""
+        final = self.n_stages - 1
+        while self.stage < final:
+            watched = range(self.stage, min(self.stage + self.lookahead, final) + 1)
+            held = [k for k in watched if self.stages[k].condition.holds(signals)]
+            if not held:
+                break
+            self.stage = min(max(held) + 1, final)
             self._start = dict(signals)
         return self.overall(signals)
 

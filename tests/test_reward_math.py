@@ -402,3 +402,62 @@ def test_gate_floor_outside_zero_one_is_refused_naming_the_parameter(bad):
 
     with pytest.raises(ValueError, match="gate_floor"):
         RewardParams(gate_floor=bad)
+
+
+def test_stage_lookahead_finishes_every_stage_up_to_the_goal_held():
+    """lookahead n: the next n goal images are watched too, each with its own streak; the furthest one held for
+    `patience` steps moves the tracker past it (to the final stage when it is the final goal); 0 is the paper's."""
+    t = StageTracker(n_stages=4, threshold=0.9, patience=2, lookahead=2)
+    assert t.watched == 3
+    assert t.update(0.1, [0.95, 0.1]) == 0
+    assert t.update(0.1, [0.95, 0.95]) == 2 and t.just_advanced  # stage 1's goal held twice: past stage 1
+    assert t.watched == 2 and t.streak == 0  # streaks start anew; only stage 3 is left ahead
+    assert [t.update(0.1, [s]) for s in (0.95, float("nan"), 0.95, 0.95)] == [2, 2, 2, 3]  # NaN breaks the streak
+    assert t.final and t.watched == 1 and t.update(0.99) == 3
+    paper = StageTracker(n_stages=3, threshold=0.9, patience=1)
+    assert paper.update(0.1, [0.99, 0.99]) == 0  # no lookahead: later goals are not read
+    with pytest.raises(ValueError, match="watches 3 goal images, got 2"):
+        StageTracker(n_stages=3, threshold=0.9, patience=1, lookahead=2).update(0.1, [0.2])
+    with pytest.raises(ValueError, match="lookahead"):
+        StageTracker(n_stages=3, threshold=0.9, patience=1, lookahead=-1)
+
+
+def test_stage_lookahead_scores_a_reversed_video_from_the_final_stage():
+    """A video that starts at the final goal (a reversed expert): with the paper's tracker it is scored in stage 0
+    and its reward rises as it plays back through stage 0's goal; with a lookahead it jumps to the final stage at
+    the start and its reward falls from there."""
+    from marvl_envs.reward.gating import OnlineCalibrator
+    from marvl_envs.reward.modes import MODES, RewardParams
+    from marvl_envs.reward.pipeline import RewardPipeline, StageEmbeddings
+
+    e = np.eye(D)
+    emb = StageEmbeddings(texts=e[[1, 2]], goals=e[[1, 2]], baseline=e[0])
+    video = [e[2]] * 4 + [e[1]] * 4 + [e[3]] * 4  # success, then stage 0's goal, then the start
+    curves = {}
+    for n in (0, 1):
+        params = RewardParams(stage_threshold=0.99, patience=2, stage_lookahead=n)
+        pipe = RewardPipeline(MODES["marvl-no-cts"], params, emb, OnlineCalibrator.from_theta([0.0, 0.0]))
+        pipe.reset(video[0])
+        curves[n] = [pipe.step(f)[0] for f in video]
+    assert curves[0][-1] > curves[0][0]  # the stage-0 tracker advances late: the reward rises as the video plays back
+    assert curves[1][3] > curves[1][-1] and max(curves[1][2:]) == curves[1][2]  # the final stage from step 2 on
+
+
+def test_state_progress_lookahead_passes_a_later_condition_that_holds():
+    from marvl_envs.conditions import Condition
+    from marvl_envs.progress import StageProgress, TaskProgress
+
+    stages = [StageProgress.of(Condition.parse(c), {"d", "lift"}) for c in ("d < 0.1", "lift > 0.2", "d > 9")]
+    paper, ahead = TaskProgress(stages), TaskProgress(stages, lookahead=1)
+    for tp in (paper, ahead):
+        tp.reset({"d": 0.5, "lift": 0.0})
+        tp.update({"d": 0.5, "lift": 0.3})  # lifted without the approach stage's condition ever holding
+    assert (paper.stage, ahead.stage) == (0, 2)
+
+
+@pytest.mark.parametrize("bad", [-1, 1.5])
+def test_stage_lookahead_must_be_a_count(bad):
+    from marvl_envs.reward.modes import RewardParams
+
+    with pytest.raises(ValueError, match="stage_lookahead"):
+        RewardParams(stage_lookahead=bad)

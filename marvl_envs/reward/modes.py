@@ -288,6 +288,9 @@ class RewardParams:
     # not the paper's: 0 leaves the CTS threshold at the random-frame quantile; f > 0 raises stage k's threshold to
     # at least its score f of the way from the stage's start to its goal image (reward/pipeline.py, gate floors)
     gate_floor: float = 0.0
+    # not the paper's: 0 compares the frame with the current stage's goal image only; n > 0 with the next n stages'
+    # goal images too, and a goal held for `patience` steps finishes every stage up to its own (reward/stages.py)
+    stage_lookahead: int = 0
 
     def __post_init__(self) -> None:
         checks = {
@@ -299,6 +302,7 @@ class RewardParams:
             "patience": isinstance(self.patience, int) and self.patience >= 1,
             "calibration_steps": isinstance(self.calibration_steps, int) and self.calibration_steps >= 1,
             "gate_floor": 0.0 <= self.gate_floor <= 1.0,
+            "stage_lookahead": isinstance(self.stage_lookahead, int) and self.stage_lookahead >= 0,
         }
         expected = {
             "rho": "a finite number >= 0",
@@ -309,6 +313,7 @@ class RewardParams:
             "patience": "an integer >= 1",
             "calibration_steps": "an integer >= 1",
             "gate_floor": "a fraction in [0, 1] (0: the paper's threshold alone)",
+            "stage_lookahead": "an integer >= 0 (0: the paper's, the current stage's goal image only)",
         }
         for name, ok in checks.items():
             if not ok:

@@ -83,7 +83,7 @@ class RewardPipeline:
         self._uses_start = kind.uses_start
         self.mode, self.params, self.emb = mode, params, embeddings
         n = embeddings.n_stages
-        self.tracker = StageTracker(n, params.stage_threshold, params.patience)
+        self.tracker = StageTracker(n, params.stage_threshold, params.patience, params.stage_lookahead)
         # shared across resets (and across the envs of a vector env when passed in)
         self.calibrator = calibrator or OnlineCalibrator(params.calibration_steps, params.quantile, n)
         self._episode_start: np.ndarray | None = None
@@ -164,7 +164,9 @@ class RewardPipeline:
             r_stage = score
         goal_similarity = float(cosine(frame, self.emb.goals[stage_before]))
         if self.mode.multi_stage:
-            self.tracker.update(goal_similarity)
+            later = self.emb.goals[stage_before + 1 : stage_before + self.tracker.watched]  # empty unless lookahead
+            ahead = [float(c) for c in np.atleast_1d(cosine(later, frame))] if len(later) else []
+            self.tracker.update(goal_similarity, ahead)
             # no reward at all while calibrating, not even a finished stage's offset
             r_vlm = 0.0 if calibrating else staged_reward(stage_before, self.emb.n_stages, r_stage)
         else:

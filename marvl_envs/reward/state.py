@@ -69,6 +69,7 @@ class StateReward:
         if calibration is not None and calibrator is not None:
             raise MarvlInputError("StateReward takes a calibration file or a calibrator, not both")
         self.mode, self.params, self.progress, self.task = mode, params, progress, task
+        self.progress.lookahead = params.stage_lookahead  # the reward's parameter, as the frame pipeline's tracker
         self._calibration = calibration
         # one threshold per layout, as the VLM pipeline has (theta is only used on the layout it was measured on)
         self._thresholds: dict[str, tuple[OnlineCalibrator, str]] = {}
