@@ -30,7 +30,6 @@ class StageTracker:
 
     Attributes:
         stage: current stage index in [0, n_stages - 1]; never decreases until ``reset``.
-        streak: consecutive steps (at the current stage) with goal similarity > threshold.
         just_advanced: True only on the ``update`` call that moved to the next stage.
     """
 
