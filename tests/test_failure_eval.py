@@ -393,6 +393,32 @@ def test_state_modes_alone_render_nothing_and_score_the_same(
     assert hovering == pytest.approx(cts_gate(0.0, theta[1], 10.0), abs=0.02)
 
 
+def test_gate_floor_and_lookahead_reach_the_failure_metrics(state_run: dict[str, Any], tmp_path: Path) -> None:
+    """The evaluation scores each episode with the thresholds its gate applied: with gate_floor 0.5 a hovering step
+    of marvl-state (progress 0 in the press stage) earns sigmoid(kappa * (0 - max(theta, 0.5))), about nothing,
+    where the paper's gate pays it sigmoid(-kappa * theta); with a lookahead the reversed video starts in the final
+    stage, so the tracker's reward falls as it plays back."""
+    from marvl_envs.reward.gating import cts_gate
+
+    run = evaluate_reward(
+        "tiny-random", ["button-press-topdown"], ["corner2"], [100], tmp_path, modes=["marvl-state", "progress"],
+        calibration_steps=50, random_steps=10, held_out_cameras=[], image_size=64, progress=False,
+        failure_kinds=("hover", "reversed"), hover_steps=5, figures=False,
+        reward_params={"gate_floor": 0.5, "stage_lookahead": 1},
+    )  # fmt: skip
+    task, before = run["per_task"]["button-press-topdown"], state_run["per_task"]["button-press-topdown"]
+    theta = task["cameras"]["corner2"]["theta"]["marvl-state"]
+    assert theta == before["cameras"]["corner2"]["theta"]["marvl-state"]  # the calibrated theta is the same
+    modes = task["failures"]["cameras"]["corner2"]["modes"]
+    hovering = modes["marvl-state"]["hover_gate_per_stage"]["1"]["hovering"]
+    assert hovering == pytest.approx(float(cts_gate(0.0, max(theta[1], 0.5), 100.0)), abs=0.02)
+    paper = before["failures"]["cameras"]["corner2"]["modes"]["marvl-state"]["hover_gate_per_stage"]["1"]["hovering"]
+    assert hovering < 0.01 and paper == pytest.approx(float(cts_gate(0.0, theta[1], 100.0)), abs=0.02)
+    assert paper > 0.4  # random actions never press the button: theta_1 is 0 and the paper's gate pays half
+    for mode in ("marvl-state", "progress"):
+        assert modes[mode]["reversed_voc"] < 0
+
+
 def test_reward_params_are_checked_before_anything_runs(tmp_path: Path) -> None:
     from marvl_envs.errors import UnknownChoiceError
 
