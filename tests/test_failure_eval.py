@@ -76,19 +76,24 @@ def test_average_precision_matches_scikit_learn() -> None:
 
 def test_stage_advance_precision_and_recall_by_hand() -> None:
     stage = [0, 0, 0, 1, 1, 1, 2, 2]
-    advanced = [False, False, True, False, False, True, False, False]  # out of 0 after step 3, out of 1 after 6
+    after = [0, 0, 1, 1, 1, 2, 2, 2]  # out of 0 after step 3, out of 1 after 6
     holds = np.zeros((8, 3), dtype=bool)
     holds[2, 0] = True  # stage 0's condition holds at step 3 only: that advance is right
     holds[6:, 1] = True  # stage 1's from step 7: the advance after step 6 came too early
-    counts = M.stage_advance_counts(stage, advanced, holds)
+    counts = M.stage_advance_counts(stage, after, holds)
     assert counts == [  # lags: the advance after step 3 when the condition first held at step 3; after 6 vs 7
         {"advances": 1, "correct": 1, "reached": 1, "recalled": 1, "lags": [0]},
         {"advances": 1, "correct": 0, "reached": 1, "recalled": 0, "lags": [-1]},
     ]
     pooled = M.precision_recall([counts])
     assert (pooled["precision"], pooled["recall"], pooled["median_lag"]) == (0.5, 0.5, -0.5)
-    never = M.precision_recall([M.stage_advance_counts([0, 0], [False, False], np.zeros((2, 2), bool))])
+    never = M.precision_recall([M.stage_advance_counts([0, 0], [0, 0], np.zeros((2, 2), bool))])
     assert math.isnan(never["precision"]) and math.isnan(never["recall"]) and math.isnan(never["median_lag"])
+    # a lookahead tracker jumps 0 -> 2 after step 2: one advance out of stage 0 and one out of stage 1
+    holds = np.zeros((4, 3), dtype=bool)
+    holds[1, 0] = True  # stage 0's condition held at step 2, stage 1's never: the jump out of 1 is wrong
+    jump = M.stage_advance_counts([0, 0, 2, 2], [0, 2, 2, 2], holds)
+    assert [(c["advances"], c["correct"], c["reached"]) for c in jump] == [(1, 1, 1), (1, 0, 0)]
 
 
 # --- per-mode scoring on hand-built curves -------------------------------------------------------------------------
@@ -148,24 +153,42 @@ def test_reversed_and_static_sequences() -> None:
     assert static.shape == seq.shape and (static == seq[0]).all()
 
 
-def test_tracker_replay_is_the_pipelines_tracker() -> None:
+@pytest.mark.parametrize("lookahead", [0, 2])
+def test_tracker_replay_is_the_pipelines_tracker(lookahead: int) -> None:
     from marvl_envs.reward.modes import MODES, RewardParams
     from marvl_envs.reward.pipeline import RewardPipeline, StageEmbeddings
 
     rng = np.random.default_rng(3)
     goals = rng.normal(size=(3, 8))
-    # frames drift from noise to goal 0, then to goal 1: the tracker must advance twice at most
+    # frames drift from noise to goal 0, then to goal 1: the tracker must advance twice, with or without lookahead
     path = [rng.normal(size=8) for _ in range(3)] + [goals[0] + 0.01 * rng.normal(size=8) for _ in range(6)]
     path += [goals[1] + 0.01 * rng.normal(size=8) for _ in range(6)]
     seq = np.stack(path)
-    params = RewardParams(stage_threshold=0.99, patience=2)
+    params = RewardParams(stage_threshold=0.99, patience=2, stage_lookahead=lookahead)
     pipeline = RewardPipeline(MODES["marvl-no-cts"], params, StageEmbeddings(goals, goals, rng.normal(size=8)))
     pipeline.reset(seq[0])
     diags = [pipeline.step(row)[1] for row in seq[1:]]
-    stage, advanced = F.tracker_replay(goals, seq, params.stage_threshold, params.patience)
+    stage, after = F.tracker_replay(goals, seq, params.stage_threshold, params.patience, lookahead)
     assert stage.tolist() == [d["stage"] for d in diags]
-    assert advanced.tolist() == [d["stage_advanced"] for d in diags]
-    assert advanced.sum() == 2
+    assert after.tolist() == [d["next_stage"] for d in diags]
+    assert (after != stage).sum() == 2
+
+
+def test_tracker_replay_with_lookahead_skips_to_the_goal_it_sees() -> None:
+    from marvl_envs.reward.modes import MODES, RewardParams
+    from marvl_envs.reward.pipeline import RewardPipeline, StageEmbeddings
+
+    rng = np.random.default_rng(4)
+    goals = rng.normal(size=(3, 8))
+    # a reversed video: the final goal from the first frame on; the paper's tracker waits in stage 0
+    seq = np.stack([goals[2] + 0.01 * rng.normal(size=8) for _ in range(6)])
+    params = RewardParams(stage_threshold=0.99, patience=2, stage_lookahead=2)
+    pipeline = RewardPipeline(MODES["marvl-no-cts"], params, StageEmbeddings(goals, goals, rng.normal(size=8)))
+    pipeline.reset(seq[0])
+    diags = [pipeline.step(row)[1] for row in seq[1:]]
+    _, after = F.tracker_replay(goals, seq, 0.99, 2, lookahead=2)
+    assert after.tolist() == [d["next_stage"] for d in diags] == [0, 2, 2, 2, 2]
+    assert F.tracker_replay(goals, seq, 0.99, 2)[1].tolist() == [0, 0, 0, 0, 0]
 
 
 def test_failure_kinds_are_parsed_and_checked() -> None:

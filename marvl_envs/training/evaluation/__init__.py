@@ -359,8 +359,8 @@ def _definitions() -> dict[str, str]:
         "false_positive_rate": "random policy: among steps with dense reward <= its first-step value and no "
         "success, the fraction with value > 0.5; value = r_stage for gated modes, r_vlm scaled by the "
         "(min, max) of the same mode's r_vlm over this task/camera's oracle episodes otherwise",
-        "above_theta_rate": "same steps: fraction with the ungated stage score above the mode's calibrated "
-        "theta (equals the false-positive rate for gated modes)",
+        "above_theta_rate": "same steps: fraction with the ungated stage score above the threshold the mode's "
+        "gate applied (its calibrated theta, raised to any gate_floor; equals the false-positive rate for gated modes)",
         "switch": "oracle rollout re-scored with the camera cycling [fixed, other task cameras...] every "
         "switch_every steps (goal images and calibration of the fixed camera): mean/max |r_switch - r_fixed|, "
         "relative = mean / range(r_fixed), Pearson correlation, Spearman of r_switch with time progress",

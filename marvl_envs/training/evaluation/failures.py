@@ -46,8 +46,9 @@ Metrics, per task x camera x mode (``r`` = the mode's r_vlm; means over seeds un
 Per task x camera (the stage tracker and the goal images do not depend on the mode):
 
 - **stage advance precision / recall** of the tracker (goal similarity above ``stage_threshold`` for
-  ``patience`` steps) against the registry conditions, on every real rollout, and the median **lag** of its
-  advances from the step the condition first held: see
+  ``patience`` steps; with ``stage_lookahead``, later stages' goals watched too, as the reward does) against
+  the registry conditions, on every real rollout, and the median **lag** of its advances from the step the
+  condition first held: see
   :func:`marvl_envs.training.evaluation.metrics.stage_advance_counts`.
 - **auprc** of cos(frame, goal image of stage k) as a detector of "stage k's condition holds at this step",
   per stage, pooled over every step of every real rollout (the last stage's: success detection), with the
@@ -422,24 +423,28 @@ def dense_metrics(
 
 # --- per-camera stage detection (mode-independent) -----------------------------------------------------------------
 def tracker_replay(
-    goals: np.ndarray, seq: np.ndarray, threshold: float, patience: int
+    goals: np.ndarray, seq: np.ndarray, threshold: float, patience: int, lookahead: int = 0
 ) -> tuple[np.ndarray, np.ndarray]:
-    """The multi-stage pipelines' stage tracker along (N+1, D) embeddings: (stage while scoring step t, advanced)."""
-    tracker = StageTracker(len(goals), threshold, patience)
-    stages, advanced = [], []
+    """The multi-stage pipelines' stage tracker along (N+1, D) embeddings: (stage while scoring step t, stage
+    after it). With ``lookahead`` (the reward's ``stage_lookahead``) it also watches later goals, as the pipeline
+    does, so one step can finish several stages."""
+    tracker = StageTracker(len(goals), threshold, patience, lookahead)
+    stages, after = [], []
     for row in seq[1:]:
         stages.append(tracker.stage)
-        advanced.append(tracker.update(float(cosine(row, goals[tracker.stage]))) != stages[-1])
-    return np.asarray(stages, dtype=np.int64), np.asarray(advanced, dtype=bool)
+        watched = goals[tracker.stage : tracker.stage + tracker.watched]
+        sims = [float(c) for c in np.atleast_1d(cosine(watched, row))]
+        after.append(tracker.update(sims[0], sims[1:]))
+    return np.asarray(stages, dtype=np.int64), np.asarray(after, dtype=np.int64)
 
 
 def stage_detection(goals: np.ndarray, episodes: dict[str, list[Episode]], camera: str, threshold: float,
-                    patience: int) -> dict[str, Any]:  # fmt: skip
+                    patience: int, lookahead: int = 0) -> dict[str, Any]:  # fmt: skip
     """Tracker precision/recall and goal-similarity AUPRC per stage, over every real rollout of one camera."""
     eps = [ep for kind in episodes for ep in episodes[kind]]
     seqs = [ep.sequence(camera) for ep in eps]
     counts = [
-        M.stage_advance_counts(*tracker_replay(goals, s, threshold, patience), ep.holds)
+        M.stage_advance_counts(*tracker_replay(goals, s, threshold, patience, lookahead), ep.holds)
         for s, ep in zip(seqs, eps, strict=True)
     ]
     pooled = M.precision_recall(counts)
@@ -484,7 +489,7 @@ def score_camera(reward: CameraReward, encoder: Any, task: TaskSpec, modes: Sequ
         multi = reward.embeddings.get(True) or stage_embeddings(encoder, task, reward.camera, True)
         params = reward.params
         out["stages"] = stage_detection(
-            multi.goals, episodes, reward.camera.name, params.stage_threshold, params.patience
+            multi.goals, episodes, reward.camera.name, params.stage_threshold, params.patience, params.stage_lookahead
         )
     else:  # only state modes: nothing rendered, and the state's own stage tracker is exact by construction
         out["stages"] = {key: math.nan for key in STAGE_METRICS} | {"advances": 0, "reached": 0, "per_stage": []}

@@ -294,7 +294,8 @@ def _random_metrics(
                 continue
             cv = reward.curve(m, reward.inputs(m, ep))
             values.append(cv.r_stage if MODES[m].gated else M.range_normalise(cv.r_vlm, low, high))
-            theta = reward.theta(m)
+            # the thresholds this episode's gate applied (theta, raised to any gate floor), else the calibrated ones
+            theta = cv.thresholds if cv.thresholds is not None else reward.theta(m)
             above.append(cv.score > theta[cv.stage] if theta is not None else np.zeros(len(cv.score), bool))
             advances += int(cv.advanced.any())
         mask = np.concatenate(masks) if masks else np.zeros(0, bool)

@@ -227,23 +227,24 @@ def average_precision(scores: ArrayLike, labels: ArrayLike) -> float:
     return float(np.sum(np.diff(np.r_[0.0, recall]) * precision))
 
 
-def stage_advance_counts(stage: ArrayLike, advanced: ArrayLike, holds: ArrayLike) -> list[dict[str, Any]]:
+def stage_advance_counts(stage: ArrayLike, after: ArrayLike, holds: ArrayLike) -> list[dict[str, Any]]:
     """Per non-final stage k of one episode: the tracker's advances out of k, how many were correct, whether
     k's condition was ever reached, whether a correct advance out of k happened (see the module doc), and
     ``lags``: each advance's step minus the step k's condition first held (negative: early; only if it held).
 
-    ``stage[t-1]``: the tracker's stage while scoring step t; ``advanced[t-1]``: it moved on after step t;
+    ``stage[t-1]``: the tracker's stage while scoring step t; ``after[t-1]``: its stage after step t (a tracker
+    with a lookahead can jump: a step from stage i to j > i + 1 advances out of every stage i..j-1 at once);
     ``holds[t-1, k]``: stage k's condition holds at step t.
     """
     st = np.asarray(stage, dtype=np.int64).reshape(-1)
-    adv = np.asarray(advanced, dtype=bool).reshape(-1)
+    nxt = np.asarray(after, dtype=np.int64).reshape(-1)
     h = np.asarray(holds, dtype=bool)
-    if h.ndim != 2 or h.shape[0] != len(st) or len(adv) != len(st):
-        raise ValueError(f"stage {st.shape}, advanced {adv.shape} and holds {h.shape} disagree")
+    if h.ndim != 2 or h.shape[0] != len(st) or len(nxt) != len(st):
+        raise ValueError(f"stage {st.shape}, after {nxt.shape} and holds {h.shape} disagree")
     held_by = np.maximum.accumulate(h, axis=0) if len(st) else h
     out: list[dict[str, Any]] = []
     for k in range(h.shape[1] - 1):
-        events = adv & (st == k)
+        events = (st <= k) & (nxt > k)
         correct = events & held_by[:, k]
         reached = bool(held_by[-1, k]) if len(st) else False
         first = int(np.argmax(held_by[:, k])) if reached else None
