@@ -105,7 +105,8 @@ def stage_progress(name: str, seed: int, stages: Sequence[StageSpec]) -> tuple[l
     for i, cond in enumerate(conditions):
         cond.check_signals(METAWORLD_SIGNALS, f"{name} stage {i + 1}")
     env, obs = make_oracle_env(name, seed)
-    policy = ENV_POLICY_MAP[backend_name(name)]()
+    policy_class: Any = ENV_POLICY_MAP[backend_name(name)]  # a concrete Policy subclass; the map is typed abstract
+    policy = policy_class()
     init_obs = obs.copy()
     boundaries: list[int] = []
     succeeded = False

@@ -62,7 +62,7 @@ def probe_task(task: str, encoder: Any, args: argparse.Namespace, bar: tqdm) -> 
         params = resolve_params(*layers, {"calibration_steps": args.calibration_steps})
         reward = CameraReward(encoder, spec, camera, ["marvl"], params)
         cal = calibration_episodes(env, encoder, [camera], args.calibration_steps, 0, bar.update)
-        reward.calibrate([ep.sequence(camera.name) for ep in cal])
+        reward.calibrate(cal)
         theta = reward.theta("marvl")
         assert theta is not None
         pipe = reward.pipelines["marvl"]

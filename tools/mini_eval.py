@@ -148,7 +148,7 @@ def evaluate(encoder: Any, task_name: str, data: dict, cameras: list[str], thres
             at_end = [float(sims[max(0, b - 2) : b + 3, k].max()) for k, b in enumerate(ends)]
             before = [float(sims[: (ends[k - 1] if k else 1), k].max()) for k in range(len(ends))]
             row = {
-                "clip": spearman(clip, t), "tdp": spearman(tdp, t),
+                "clip": spearman(np.asarray(clip), t), "tdp": spearman(np.asarray(tdp), t),
                 "at_end": at_end, "before": before, "sims": sims, "ends": ends, "emb": e, "stage_emb": stage_emb,
             }  # fmt: skip
             row["staged"] = staged_spearman(row, threshold)

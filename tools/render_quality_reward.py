@@ -10,19 +10,21 @@ from __future__ import annotations
 
 import argparse
 import time
+from typing import cast
 
 import gymnasium as gym
 import numpy as np
 from scipy.stats import spearmanr
 
 import marvl_envs  # noqa: F401
+from marvl_envs.env import MarvlEnv
 
 QUALITIES = ("full", "no-msaa", "fast", "decimated")
 
 
 def rollout(task: str, quality: str, backbone: str, seed: int) -> tuple[np.ndarray, float]:
     env = gym.make(f"MARVL-{task}-v0", reward="clip", backbone=backbone, render_quality=quality)
-    base = env.unwrapped
+    base = cast(MarvlEnv, env.unwrapped)
     env.reset(seed=seed)
     oracle = base.sim.make_oracle()
     rewards, render_s = [], []

@@ -17,12 +17,13 @@ import hashlib
 import json
 import sys
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import gymnasium as gym
 import numpy as np
 
 import marvl_envs
+from marvl_envs.env import MarvlEnv
 
 CASES: list[tuple[str, dict[str, Any]]] = [
     ("MARVL-drawer-open-v0", {"backbone": "mini", "calibration_steps": 20}),
@@ -65,7 +66,7 @@ def fingerprint(steps: int = 40) -> dict[str, Any]:
             "rewards": rewards,
             "infos": sha(json.dumps(infos, sort_keys=True).encode()),
             "obs": sha(np.asarray(obs).tobytes()),
-            "frame": sha(env.unwrapped.sim.render().tobytes()),
+            "frame": sha(cast(MarvlEnv, env.unwrapped).sim.render().tobytes()),
             "calibration_key": calibration_key(env.unwrapped),
         }
         env.close()
