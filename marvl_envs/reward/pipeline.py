@@ -162,10 +162,8 @@ class RewardPipeline:
             r_stage = 0.0 if theta is None else float(cts_gate(score, float(theta[stage_before]), self.params.kappa))
         else:
             r_stage = score
-        goal_similarity = float(cosine(frame, self.emb.goals[stage_before]))
+        goal_similarity, ahead = watched_similarities(self.tracker, self.emb.goals, frame)
         if self.mode.multi_stage:
-            later = self.emb.goals[stage_before + 1 : stage_before + self.tracker.watched]  # empty unless lookahead
-            ahead = [float(c) for c in np.atleast_1d(cosine(later, frame))] if len(later) else []
             self.tracker.update(goal_similarity, ahead)
             # no reward at all while calibrating, not even a finished stage's offset
             r_vlm = 0.0 if calibrating else staged_reward(stage_before, self.emb.n_stages, r_stage)
@@ -183,7 +181,17 @@ class RewardPipeline:
         }
 
 
+def watched_similarities(tracker: StageTracker, goals: np.ndarray, frame: np.ndarray) -> tuple[float, list[float]]:
+    """What ``tracker.update`` reads for this frame: cos(frame, the current stage's goal image) and the cosines with
+    the later goal images it watches (none unless it has a lookahead)."""
+    stage = tracker.stage
+    similarity = float(cosine(frame, goals[stage]))
+    later = goals[stage + 1 : stage + tracker.watched]
+    return similarity, ([float(c) for c in np.atleast_1d(cosine(later, frame))] if len(later) else [])
+
+
 __all__ = [
     "RewardPipeline",
     "StageEmbeddings",
+    "watched_similarities",
 ]

@@ -70,6 +70,7 @@ import marvl_envs.training.evaluation.metrics as M
 from marvl_envs.errors import MarvlInputError, unknown_choice
 from marvl_envs.reward.gating import cts_gate
 from marvl_envs.reward.modes import MODES, reference_mode
+from marvl_envs.reward.pipeline import watched_similarities
 from marvl_envs.reward.projection import cosine
 from marvl_envs.reward.stages import StageTracker
 from marvl_envs.specs import CameraSpec, TaskSpec
@@ -432,9 +433,7 @@ def tracker_replay(
     stages, after = [], []
     for row in seq[1:]:
         stages.append(tracker.stage)
-        watched = goals[tracker.stage : tracker.stage + tracker.watched]
-        sims = [float(c) for c in np.atleast_1d(cosine(watched, row))]
-        after.append(tracker.update(sims[0], sims[1:]))
+        after.append(tracker.update(*watched_similarities(tracker, goals, row)))  # as the pipeline feeds it
     return np.asarray(stages, dtype=np.int64), np.asarray(after, dtype=np.int64)
 
 
